@@ -279,8 +279,7 @@ def locate_dataset(args: Args) -> str:
 
 def download_dataset(url: str, target_root: Path):
     """Download pusht.zip with a progress bar and unpack it into target_root (it holds pusht/*.zarr)."""
-    target_root.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=target_root) as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         archive = os.path.join(tmp, "pusht.zip")
         with urllib.request.urlopen(url, timeout=30) as response, open(archive, "wb") as out:
             total = int(response.headers.get("Content-Length") or 0)
@@ -293,7 +292,7 @@ def download_dataset(url: str, target_root: Path):
         found = list(Path(tmp).rglob("pusht_cchi_v7_replay.zarr"))
         if not found:
             raise RuntimeError("the archive holds no pusht_cchi_v7_replay.zarr")
-        (target_root / "pusht").mkdir(exist_ok=True)
+        (target_root / "pusht").mkdir(parents=True, exist_ok=True)
         shutil.move(str(found[0]), str(target_root / DATASET_RELPATH))
 
 
@@ -645,6 +644,8 @@ def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str
             obs_t = normalizer["obs"].normalize(torch.as_tensor(history, device=device))
             chunk = diffusion.sample(model, obs_t, args.horizon, normalizer["action"].scale.numel(), generator)
             chunk = normalizer["action"].unnormalize(chunk).cpu().numpy()  # (N, H, Da)
+            if not np.isfinite(chunk[~done]).all():
+                raise UserError("the policy produced non-finite actions; the weights have diverged")
             chunk_ms.append((time.perf_counter() - start) * 1000)
             for action in chunk[:, args.obs_steps - 1:args.obs_steps - 1 + args.action_steps].transpose(1, 0, 2):
                 state, reward, terminated, truncated, _ = envs.step(action)  # action: (N, Da)
@@ -851,7 +852,15 @@ if __name__ == "__main__":
                 "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
                 "args": {**asdict(args), "run_name": run_name}, "num_parameters": n_params}
 
+    saved_step = ckpt["step"] if ckpt is not None else None
+
+    def kept_checkpoint():
+        if saved_step is None:
+            return "no checkpoint was saved" + ("" if args.save_model else "; --save-model keeps one")
+        return f"the last good checkpoint, step {saved_step}, is kept in {run_dir}/checkpoint.pt"
+
     def run_evaluation():
+        global saved_step
         result = evaluate(ema, normalizer, diffusion, args, device, video_dir and os.path.join(video_dir, str(step)),
                           desc=f"eval @ {step}")
         result["step"] = step
@@ -867,6 +876,7 @@ if __name__ == "__main__":
         if args.save_model:
             path = os.path.join(run_dir, "checkpoint.pt")
             save_checkpoint(path, checkpoint_payload())
+            saved_step = step
             if args.keep_checkpoints:
                 shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
 
@@ -879,9 +889,9 @@ if __name__ == "__main__":
         actions = action_all[batch]  # (B, H, Da)
         loss = diffusion.loss(model, actions, obs, generator)
         if not torch.isfinite(loss):
-            writer.close()
-            kept = " The last good checkpoint is kept in " + run_dir + "." if args.save_model else ""
-            fail(f"the loss became {loss.item()} at step {step + 1}; lower --learning-rate or check the data.{kept}")
+            bar.close()
+            fail(f"the loss became {loss.item()} at step {step + 1}; lower --learning-rate or check the data "
+                 f"({kept_checkpoint()})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -899,7 +909,11 @@ if __name__ == "__main__":
             writer.add_scalar("charts/SPS", sps, step)
             bar.set_postfix(loss=f"{loss.item():.4f}", sps=f"{sps:.1f}")
         if step % args.eval_every == 0 or step == args.total_steps:
-            run_evaluation()
+            try:
+                run_evaluation()
+            except UserError as exc:
+                bar.close()
+                fail(f"{exc} at step {step}; lower --learning-rate ({kept_checkpoint()})")
     bar.close()
     summary = summarize(history)
     write_json(eval_path, {"evaluations": history, "summary": summary})

@@ -1,0 +1,105 @@
+"""Shared helpers: the real Push-T data when ../shared/data has it, a small generated replay buffer otherwise."""
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+REAL_PUSHT = next((p for p in (REPO / "data" / "pusht" / "pusht_cchi_v7_replay.zarr",
+                               REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr") if p.exists()),
+                  None)
+needs_real_pusht = pytest.mark.skipif(REAL_PUSHT is None, reason="needs the real Push-T dataset in data/ or ../shared/data")
+
+# Tiny flags shared by every subprocess run: a 32-wide network, 4 steps, 2 short evaluation episodes.
+TINY = ["--d-model", "32", "--n-heads", "4", "--n-dit-blocks", "1", "--n-res-blocks", "1", "--n-groups", "4",
+        "--batch-size", "8", "--total-steps", "4", "--eval-every", "2", "--eval-episodes", "2", "--num-envs", "2",
+        "--max-episode-steps", "16", "--num-threads", "1", "--log-every", "1"]
+
+
+def load_script(name: str):
+    """Import a top-level script as a module (its training loop sits behind `if __name__ == "__main__"`)."""
+    spec = importlib.util.spec_from_file_location(name, REPO / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run_script(name: str, args: list, cwd, tiny: bool = True, timeout: int = 300,
+               script_dir=REPO) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, str(Path(script_dir) / f"{name}.py"), *(TINY if tiny else []), *map(str, args)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def assert_clean_error(proc: subprocess.CompletedProcess, *fragments: str):
+    """A bad input ends with a non-zero exit and one 'error:' line naming the problem, with no traceback."""
+    assert proc.returncode != 0, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, proc.stderr
+    for fragment in fragments:
+        assert fragment in errors[0], errors[0]
+    return errors[0]
+
+
+def write_pusht_zarr(path, state, action, keypoint, episode_ends, chunk_rows=64):
+    """Write a replay buffer in the layout of pusht_cchi_v7_replay.zarr (zarr v2, data/ and meta/)."""
+    import zarr
+
+    root = zarr.open_group(str(path), mode="w", zarr_format=2)
+    for key, value in (("data/state", state), ("data/action", action), ("data/keypoint", keypoint),
+                       ("data/n_contacts", np.zeros((len(state), 1), np.float32))):
+        array = root.create_array(key, shape=value.shape, chunks=(chunk_rows, *value.shape[1:]), dtype="f4")
+        array[:] = value
+    ends = root.create_array("meta/episode_ends", shape=(len(episode_ends),), chunks=(len(episode_ends),), dtype="i8")
+    ends[:] = episode_ends
+
+
+def generate_pusht_fixture(path, num_episodes: int = 6, length: int = 40, seed: int = 0):
+    """Roll gym-pusht with a scripted agent that sweeps towards the block, recording what the dataset records."""
+    import gymnasium as gym
+
+    pusht = load_script("dit1dlnet_pusht")
+    rng = np.random.default_rng(seed)
+    states, actions = [], []
+    env = gym.make("gym_pusht/PushT-v0", obs_type="state").unwrapped
+    for episode in range(num_episodes):
+        state, _ = env.reset(seed=seed + episode)
+        for _ in range(length):
+            target = state[2:4] + rng.normal(0, 30, size=2)
+            action = np.clip(target, 0, 512).astype(np.float32)
+            states.append(state.astype(np.float32))
+            actions.append(action)
+            state, *_ = env.step(action)
+    env.close()
+    state = np.stack(states)
+    keypoint = pusht.block_keypoints(state[:, 2:5].astype(np.float64)).astype(np.float32)
+    ends = np.arange(1, num_episodes + 1) * length
+    write_pusht_zarr(path, state, np.stack(actions), keypoint, ends)
+
+
+@pytest.fixture(scope="session")
+def pusht_zarr(tmp_path_factory):
+    """The real dataset when present; otherwise a small generated one with the same layout."""
+    if REAL_PUSHT is not None:
+        return str(REAL_PUSHT)
+    path = tmp_path_factory.mktemp("fixture") / "pusht_fixture.zarr"
+    generate_pusht_fixture(path)
+    return str(path)
+
+
+@pytest.fixture(scope="session")
+def small_zarr(tmp_path_factory):
+    """Always the small generated replay buffer: tests that damage a dataset copy this one."""
+    path = tmp_path_factory.mktemp("small") / "pusht_small.zarr"
+    generate_pusht_fixture(path, num_episodes=4, length=30)
+    return str(path)
+
+
+@pytest.fixture(scope="session")
+def pusht():
+    return load_script("dit1dlnet_pusht")

@@ -1,0 +1,212 @@
+"""Unit tests of dit1dlnet_pusht.py: data windows, normalizer, network, DDPM, keypoints and simulator replay."""
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from conftest import needs_real_pusht
+
+
+# ---------------------------------------------------------------------------------------------------------- data
+def test_windows_pad_by_repeating_edge_frames(pusht):
+    ends = np.array([5, 12])  # episode 0: frames 0..4, episode 1: frames 5..11
+    windows = pusht.make_windows(ends, np.arange(2), horizon=4, pad_before=1, pad_after=2)
+    # episode 0 has window starts -1..3 and episode 1 has -1..5 (relative), so 5 + 7 windows
+    assert windows.shape == (12, 4)
+    np.testing.assert_array_equal(windows[0], [0, 0, 1, 2])  # frame 0 repeated before the episode
+    np.testing.assert_array_equal(windows[4], [3, 4, 4, 4])  # frame 4 repeated after it
+    np.testing.assert_array_equal(windows[5], [5, 5, 6, 7])  # episode 1 starts at its own first frame
+    np.testing.assert_array_equal(windows[-1], [10, 11, 11, 11])
+    assert windows.min() == 0 and windows.max() == 11
+    # no window mixes two episodes
+    assert all(set(w) <= set(range(5)) or set(w) <= set(range(5, 12)) for w in windows.tolist())
+
+
+def test_windows_first_executed_action_is_episode_start(pusht):
+    ends = np.array([30])
+    obs_steps, action_steps, horizon = 2, 8, 16
+    windows = pusht.make_windows(ends, np.arange(1), horizon, obs_steps - 1, action_steps - 1)
+    first, last = windows[0], windows[-1]
+    assert first[obs_steps - 1] == 0  # the newest observation and the first executed action are frame 0
+    assert last[obs_steps - 1 + action_steps - 1] == 29  # the last executed action can be the episode's last
+
+
+def test_select_episodes(pusht):
+    ends = np.arange(1, 207) * 10
+    assert len(pusht.select_episodes(ends, None, 0)) == 206
+    subset = pusht.select_episodes(ends, 90, 0)
+    assert len(subset) == 90 and len(set(subset.tolist())) == 90
+    np.testing.assert_array_equal(subset, pusht.select_episodes(ends, 90, 0))  # seeded
+
+
+def test_normalizer_round_trip(pusht):
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(500, 4, generator=gen) * torch.tensor([512.0, 3.0, 0.01, 1.0]) + torch.tensor([0, -1.0, 5, 0])
+    x[:, 3] = 7.0  # a constant dimension
+    norm = pusht.Normalizer.fit(x)
+    y = norm.normalize(x)
+    torch.testing.assert_close(y[:, :3].min(0).values, -torch.ones(3))
+    torch.testing.assert_close(y[:, :3].max(0).values, torch.ones(3))
+    torch.testing.assert_close(y[:, 3], torch.zeros(500))
+    torch.testing.assert_close(norm.unnormalize(y), x, atol=1e-4, rtol=1e-5)
+    # rebuilt from the stored statistics, as --eval-only does
+    again = pusht.Normalizer(norm.low, norm.high)
+    torch.testing.assert_close(again.normalize(x), y)
+
+
+# ------------------------------------------------------------------------------------------------------- network
+@pytest.mark.parametrize("horizon,obs_steps", [(16, 2), (8, 1), (32, 3), (10, 2)])
+def test_network_output_shapes(pusht, horizon, obs_steps):
+    net = pusht.DiT1dLnet(obs_dim=20, action_dim=2, horizon=horizon, obs_steps=obs_steps, d_model=64, n_heads=4,
+                          n_dit_blocks=2, n_res_blocks=2)
+    x = torch.randn(3, horizon, 2)
+    out = net(x, torch.tensor([0, 2, 4]), torch.randn(3, obs_steps, 20))
+    assert out.shape == (3, horizon, 2)
+
+
+@pytest.mark.parametrize("variant", [
+    {}, {"dit_blocks": False}, {"cnn_decoder": False}, {"film_shift": True}, {"residual": "single"},
+    {"residual": "none"}])
+def test_ablation_variants_build_and_train(pusht, variant):
+    net = pusht.DiT1dLnet(20, 2, 16, 2, d_model=64, n_heads=4, n_dit_blocks=2, n_res_blocks=1, **variant)
+    x, obs = torch.randn(4, 16, 2), torch.randn(4, 2, 20)
+    out = net(x, torch.tensor([0, 1, 2, 3]), obs)
+    assert out.shape == (4, 16, 2) and torch.isfinite(out).all()
+    out.square().mean().backward()
+    assert all(p.grad is not None for p in net.parameters() if p.requires_grad)
+    assert len(net.blocks) == (0 if variant.get("dit_blocks") is False else 2)
+    if variant.get("cnn_decoder", True):
+        expected = {"triple": 3, "single": 1, "none": 0}[variant.get("residual", "triple")]
+        assert len(net.action_residuals) == expected
+
+
+def test_dit_block_modulation_is_asymmetric_and_starts_as_identity(pusht):
+    d = 32
+    block = pusht.DiTBlock(d, 4, film_shift=False)
+    assert block.modulation[1].out_features == 5 * d  # scale+shift before attention, scale only before the MLP
+    assert pusht.DiTBlock(d, 4, film_shift=True).modulation[1].out_features == 6 * d
+    x, c = torch.randn(2, 16, d), torch.randn(2, d)
+    torch.testing.assert_close(block(x, c), x)  # zero-initialised gates
+    # once trained (non-zero modulation), the MLP branch sees no shift: shifting its input changes nothing else
+    torch.nn.init.normal_(block.modulation[1].weight)
+    assert not torch.allclose(block(x, c), x)
+
+
+def test_default_size_matches_paper_table4(pusht):
+    # Lift-ph: obs 19 x 2 steps, action 10, horizon 16 -> 13.48M parameters in Table 4
+    net = pusht.build_model(pusht.Args(), obs_dim=19, action_dim=10)
+    n = sum(p.numel() for p in net.parameters())
+    assert abs(n - 13.48e6) / 13.48e6 < 0.05, n
+
+
+# ----------------------------------------------------------------------------------------------------- diffusion
+def test_cosine_schedule_closed_form(pusht):
+    K = 5
+    ddpm = pusht.DDPM(K, "cpu")
+    f = lambda t: math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+    for k in range(K - 1):  # the last beta is capped at 0.999
+        assert ddpm.alpha_bars[k].item() == pytest.approx(f((k + 1) / K) / f(0), rel=1e-5)
+    assert ddpm.betas[-1].item() == pytest.approx(0.999)
+    assert torch.all(ddpm.betas > 0) and torch.all(ddpm.betas <= 0.999)
+    torch.testing.assert_close(ddpm.alpha_bars, torch.cumprod(1 - ddpm.betas, 0))
+
+
+def test_forward_noising_matches_eq2(pusht):
+    ddpm = pusht.DDPM(50, "cpu")
+    x0, eps = torch.randn(6, 16, 2), torch.randn(6, 16, 2)
+    k = torch.tensor([0, 1, 10, 25, 48, 49])
+    ab = ddpm.alpha_bars[k][:, None, None]
+    torch.testing.assert_close(ddpm.add_noise(x0, eps, k), ab.sqrt() * x0 + (1 - ab).sqrt() * eps)
+
+
+def test_reverse_step_matches_ddpm_posterior(pusht):
+    ddpm = pusht.DDPM(50, "cpu")
+    gen = torch.Generator().manual_seed(0)
+    for k in (40, 10, 1):
+        x0 = 0.5 * torch.rand(4, 16, 2, generator=gen) - 0.25  # well inside [-1, 1]: clipping is inactive
+        eps = torch.randn(4, 16, 2, generator=gen)
+        x_k = ddpm.add_noise(x0, eps, torch.full((4,), k))
+        z = torch.randn(4, 16, 2, generator=gen)
+        # eq. (7): x_{k-1} = 1/sqrt(alpha_k) (x_k - beta_k / sqrt(1 - alpha_bar_k) eps) + sigma_k z
+        alpha, beta, ab = ddpm.alphas[k], ddpm.betas[k], ddpm.alpha_bars[k]
+        sigma = (beta * (1 - ddpm.alpha_bars[k - 1]) / (1 - ab)).sqrt()
+        expected = (x_k - beta / (1 - ab).sqrt() * eps) / alpha.sqrt() + sigma * z
+        torch.testing.assert_close(ddpm.step(eps, k, x_k, z), expected, atol=1e-5, rtol=1e-4)
+    # the last step returns the clipped x0 estimate with no noise (alpha_bar_{-1} = 1)
+    x_0 = torch.randn(2, 16, 2)
+    eps = torch.randn(2, 16, 2)
+    x0_hat = ((x_0 - (1 - ddpm.alpha_bars[0]).sqrt() * eps) / ddpm.alpha_bars[0].sqrt()).clamp(-1, 1)
+    torch.testing.assert_close(ddpm.step(eps, 0, x_0, torch.randn(2, 16, 2)), x0_hat)
+
+
+def test_sampler_recovers_data_with_an_oracle_denoiser(pusht):
+    """With the exact noise as the prediction, ancestral sampling through every step lands on the target."""
+    ddpm = pusht.DDPM(5, "cpu")
+    target = torch.full((3, 16, 2), 0.3)
+
+    def oracle(x, k, obs):
+        ab = ddpm.alpha_bars[k][:, None, None]
+        return (x - ab.sqrt() * target) / (1 - ab).sqrt()
+    out = ddpm.sample(oracle, torch.zeros(3, 2, 20), 16, 2, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(out, target)
+
+
+# ------------------------------------------------------------------------------------------ keypoints and replay
+@needs_real_pusht
+def test_keypoints_match_dataset(pusht, pusht_zarr):
+    data = pusht.load_pusht_zarr(pusht_zarr)
+    state, keypoint = data["state"].astype(np.float64), data["keypoint"].astype(np.float64)
+    # re-derive the local points: rotate each frame's keypoints back into the block frame
+    cos, sin = np.cos(state[:, 4:5]), np.sin(state[:, 4:5])
+    d = keypoint - state[:, None, 2:4]
+    local = np.stack([cos * d[..., 0] + sin * d[..., 1], -sin * d[..., 0] + cos * d[..., 1]], axis=-1)
+    np.testing.assert_allclose(np.median(local, axis=0), pusht.KEYPOINTS_LOCAL, atol=1e-3)
+    error = np.abs(pusht.block_keypoints(state[:, 2:5]) - keypoint).max(axis=(1, 2))  # (N,) px
+    # The dataset recorded the first few frames of some episodes before its physics settled (up to ~2 px off in
+    # frames 0-4); a further ~50 frames are off by 0.05-0.15 px. Everything else matches to float32 precision.
+    starts = np.concatenate([[0], data["episode_ends"][:-1]])
+    frame_in_episode = np.arange(len(state)) - np.repeat(starts, np.diff(np.concatenate([[0], data["episode_ends"]])))
+    settled = frame_in_episode >= 5
+    assert error[settled].max() < 0.15, error[settled].max()
+    assert np.mean(error < 0.05) > 0.995
+    assert np.median(error) < 1e-3
+    # the policy observation: 18 keypoint coordinates, then the agent's xy
+    obs = pusht.state_to_obs(state, "keypoints")
+    np.testing.assert_allclose(obs[settled, :18], keypoint[settled].reshape(-1, 18), atol=0.15)
+    np.testing.assert_allclose(obs[:, 18:], state[:, :2], atol=1e-4)
+
+
+def test_env_observation_matches_dataset_frame(pusht, pusht_zarr):
+    """Put the simulator in a recorded state: its observation, through state_to_obs, is the recorded one."""
+    data = pusht.load_pusht_zarr(pusht_zarr)
+    env = pusht.make_env(300)().unwrapped
+    env.reset(seed=0)
+    for frame in (5, len(data["state"]) // 2):
+        pusht.set_pusht_state(env, data["state"][frame].astype(np.float64))
+        obs = pusht.state_to_obs(env.get_obs()[None], "keypoints")[0]
+        np.testing.assert_allclose(obs[:18], data["keypoint"][frame].reshape(18), atol=0.05)
+        np.testing.assert_allclose(obs[18:], data["state"][frame, :2], atol=1e-3)
+    env.close()
+
+
+@pytest.mark.parametrize("episode", [0, 1, 100])
+def test_replay_reproduces_recorded_states(pusht, pusht_zarr, episode):
+    data = pusht.load_pusht_zarr(pusht_zarr)
+    ends = data["episode_ends"]
+    episode = min(episode, len(ends) - 1)
+    start, end = (0 if episode == 0 else ends[episode - 1]), ends[episode]
+    states, actions = data["state"][start:end].astype(np.float64), data["action"][start:end].astype(np.float64)
+    env = gym.make("gym_pusht/PushT-v0", obs_type="state").unwrapped
+    env.reset(seed=0)
+    pusht.set_pusht_state(env, states[0])
+    worst = 0.0
+    for t in range(len(actions) - 1):
+        env.step(actions[t])
+        sim = np.array([*env.agent.position, *env.block.position])
+        worst = max(worst, np.abs(sim - states[t + 1, :4]).max())
+        angle_error = (env.block.angle - states[t + 1, 4] + np.pi) % (2 * np.pi) - np.pi
+        assert abs(angle_error) < 1e-4, (t, angle_error)
+    env.close()
+    assert worst <= 1e-3, worst
