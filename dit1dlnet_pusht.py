@@ -225,11 +225,12 @@ def state_to_obs(state: np.ndarray, obs_type: str) -> np.ndarray:
     return np.concatenate([keypoints, state[:, :2]], axis=-1).astype(np.float32)  # (N, 20)
 
 
-def obs_dim_of(obs_type: str) -> int:
-    return 20 if obs_type == "keypoints" else 5
+def dims_of(args) -> tuple:
+    """(obs_dim, action_dim) of the policy; the action is the agent's absolute target position in pixels."""
+    return (20 if args.obs_type == "keypoints" else 5), 2
 
 
-def make_env(max_episode_steps: int, render: bool = False):
+def make_env(max_episode_steps: int):
     def thunk():
         # obs_type="state" gives the exact simulator pose; `state_to_obs` turns it into the policy's observation.
         return gym.make("gym_pusht/PushT-v0", obs_type="state", render_mode="rgb_array",
@@ -332,6 +333,13 @@ def load_pusht_zarr(path: str) -> dict:
             raise UserError(f"{path}: '{key}' contains NaN or inf values; the dataset is corrupt")
     arrays["episode_ends"] = ends
     return arrays
+
+
+def load_dataset(args) -> dict:
+    """The training data of the benchmark: per-frame observations and actions, and each episode's end index."""
+    data = load_pusht_zarr(locate_dataset(args))
+    return {"obs": state_to_obs(data["state"], args.obs_type), "action": data["action"].astype(np.float32),
+            "episode_ends": data["episode_ends"]}
 
 
 def select_episodes(episode_ends: np.ndarray, max_episodes: Optional[int], seed: int) -> np.ndarray:
@@ -739,7 +747,7 @@ if __name__ == "__main__":
             check_same_architecture(args, ckpt, args.resume)
         data = None
         if not args.eval_only:
-            data = load_pusht_zarr(locate_dataset(args))
+            data = load_dataset(args)
     except UserError as exc:
         fail(str(exc))
 
@@ -763,7 +771,7 @@ if __name__ == "__main__":
             fail(f"{run_dir} already exists; wait a second and start again")
     os.makedirs(run_dir, exist_ok=True)
 
-    obs_dim, action_dim = obs_dim_of(args.obs_type), 2
+    obs_dim, action_dim = dims_of(args)
     model = build_model(args, obs_dim, action_dim).to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
     n_params = sum(p.numel() for p in model.parameters())
@@ -800,8 +808,8 @@ if __name__ == "__main__":
     # Data: the whole low-dim dataset lives on the device; batches are gathered by index.
     episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
     windows = make_windows(data["episode_ends"], episodes, args.horizon, args.obs_steps - 1, args.action_steps - 1)
-    obs_all = torch.as_tensor(state_to_obs(data["state"], args.obs_type), device=device)  # (T, Do)
-    action_all = torch.as_tensor(data["action"], dtype=torch.float32, device=device)  # (T, Da)
+    obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
+    action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
     used_frames = torch.as_tensor(np.unique(windows), device=device)
     normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
                   "action": Normalizer.fit(action_all[used_frames]).to(device)}
@@ -901,6 +909,8 @@ if __name__ == "__main__":
         with torch.no_grad():
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1 - decay)
+            for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. BatchNorm statistics: copied, not averaged
+                b_ema.copy_(b)
         bar.update(1)
         if step % args.log_every == 0 or step == args.total_steps:
             sps = (step - start_step) / (time.time() - start_time)

@@ -14,10 +14,20 @@ REAL_PUSHT = next((p for p in (REPO / "data" / "pusht" / "pusht_cchi_v7_replay.z
                   None)
 needs_real_pusht = pytest.mark.skipif(REAL_PUSHT is None, reason="needs the real Push-T dataset in data/ or ../shared/data")
 
-# Tiny flags shared by every subprocess run: a 32-wide network, 4 steps, 2 short evaluation episodes.
-TINY = ["--d-model", "32", "--n-heads", "4", "--n-dit-blocks", "1", "--n-res-blocks", "1", "--n-groups", "4",
-        "--batch-size", "8", "--total-steps", "4", "--eval-every", "2", "--eval-episodes", "2", "--num-envs", "2",
+SCRIPTS = ("dit1dlnet_pusht", "diffusion_policy_unet", "diffusion_bc")
+
+# Tiny flags shared by every subprocess run: 4 steps, 2 short evaluation episodes...
+TINY = ["--batch-size", "8", "--total-steps", "4", "--eval-every", "2", "--eval-episodes", "2", "--num-envs", "2",
         "--max-episode-steps", "16", "--num-threads", "1", "--log-every", "1"]
+# ...and each network at a tiny width.
+NET_TINY = {
+    "dit1dlnet_pusht": ["--d-model", "32", "--n-heads", "4", "--n-dit-blocks", "1", "--n-res-blocks", "1",
+                        "--n-groups", "4"],
+    "diffusion_policy_unet": ["--down-dims", "16", "32", "64", "--step-embed-dim", "32", "--obs-embed-dim", "32",
+                              "--n-groups", "4"],
+    "diffusion_bc": ["--embed-dim", "16", "--hidden-dim", "32", "--diffusion-steps", "5", "--extra-sample-steps",
+                     "2"],
+}
 
 
 def load_script(name: str):
@@ -30,7 +40,8 @@ def load_script(name: str):
 
 def run_script(name: str, args: list, cwd, tiny: bool = True, timeout: int = 300,
                script_dir=REPO) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, str(Path(script_dir) / f"{name}.py"), *(TINY if tiny else []), *map(str, args)]
+    cmd = [sys.executable, str(Path(script_dir) / f"{name}.py"), *((TINY + NET_TINY[name]) if tiny else []),
+           *map(str, args)]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
 

@@ -1,5 +1,5 @@
-"""End-to-end runs of dit1dlnet_pusht.py as a subprocess, with tiny flags: smoke, determinism, save/resume/eval-only,
-and every bad input the script must refuse cleanly."""
+"""End-to-end runs of the three Push-T scripts as subprocesses, with tiny flags: smoke, determinism,
+save/resume/eval-only, and every bad input a script must refuse cleanly."""
 import glob
 import json
 import os
@@ -9,9 +9,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import REPO, assert_clean_error, run_script
+from conftest import REPO, SCRIPTS, assert_clean_error, run_script
 
-SCRIPT = "dit1dlnet_pusht"
+each_script = pytest.mark.parametrize("script", SCRIPTS)
+NETWORK_NAME = {"dit1dlnet_pusht": "DiT1dLnet", "diffusion_policy_unet": "ConditionalUnet1D",
+                "diffusion_bc": "DiffusionBC (mlp-sieve)"}
 
 
 def only_run_dir(cwd) -> Path:
@@ -28,14 +30,15 @@ def tensorboard_scalars(run_dir: Path, tag: str):
     return [(e.step, e.value) for e in acc.Scalars(tag)]
 
 
-def test_smoke_train_eval_and_same_seed_same_losses(pusht_zarr, tmp_path):
+@each_script
+def test_smoke_train_eval_and_same_seed_same_losses(script, pusht_zarr, tmp_path):
     first, second = tmp_path / "a", tmp_path / "b"
     first.mkdir(), second.mkdir()
-    proc = run_script(SCRIPT, ["--dataset-path", pusht_zarr, "--seed", "3"], cwd=first)
+    proc = run_script(script, ["--dataset-path", pusht_zarr, "--seed", "3"], cwd=first)
     assert proc.returncode == 0, proc.stderr
-    assert "parameters" in proc.stdout and "summary: LAST score=" in proc.stdout
+    assert f"{NETWORK_NAME[script]}: " in proc.stdout and "summary: LAST score=" in proc.stdout
     run_dir = only_run_dir(first)
-    assert run_dir.name.startswith("pusht__dit1dlnet_pusht__3__")
+    assert run_dir.name.startswith(f"pusht__{script}__3__")
     report = json.loads((run_dir / "eval.json").read_text())
     assert [e["step"] for e in report["evaluations"]] == [2, 4]
     for evaluation in report["evaluations"]:
@@ -51,7 +54,7 @@ def test_smoke_train_eval_and_same_seed_same_losses(pusht_zarr, tmp_path):
                 "perf/inference_ms_per_chunk_batch1"):
         assert tensorboard_scalars(run_dir, tag), tag
     # the same seed again, with videos on (recording must not change training): identical losses and scores
-    proc = run_script(SCRIPT, ["--dataset-path", pusht_zarr, "--seed", "3", "--capture-video",
+    proc = run_script(script, ["--dataset-path", pusht_zarr, "--seed", "3", "--capture-video",
                                "--video-episodes", "1"], cwd=second)
     assert proc.returncode == 0, proc.stderr
     other = only_run_dir(second)
@@ -65,9 +68,10 @@ def test_smoke_train_eval_and_same_seed_same_losses(pusht_zarr, tmp_path):
     assert all(os.path.getsize(v) > 0 for v in videos)
 
 
-def test_save_resume_matches_uninterrupted_run_and_eval_only(pusht_zarr, tmp_path):
+@each_script
+def test_save_resume_matches_uninterrupted_run_and_eval_only(script, pusht_zarr, tmp_path):
     flags = ["--dataset-path", pusht_zarr, "--seed", "5", "--total-steps", "6", "--eval-every", "3", "--save-model"]
-    proc = run_script(SCRIPT, flags + ["--keep-checkpoints"], cwd=tmp_path)
+    proc = run_script(script, flags + ["--keep-checkpoints"], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     run_dir = only_run_dir(tmp_path)
     final = torch.load(run_dir / "checkpoint.pt", weights_only=False)
@@ -78,7 +82,7 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(pusht_zarr, tmp_pat
     middle = tmp_path / "interrupted_at_3.pt"
     shutil.copyfile(run_dir / "checkpoint_3.pt", middle)
     assert torch.load(middle, weights_only=False)["step"] == 3
-    proc = run_script(SCRIPT, flags + ["--resume", middle], cwd=tmp_path)
+    proc = run_script(script, flags + ["--resume", middle], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "resumed" in proc.stdout
     resumed = torch.load(run_dir / "checkpoint.pt", weights_only=False)
@@ -91,7 +95,7 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(pusht_zarr, tmp_pat
     # the normalizer statistics travel with the checkpoint: evaluate with no dataset anywhere in reach
     elsewhere = tmp_path / "no_data"
     elsewhere.mkdir()
-    proc = run_script(SCRIPT, ["--eval-only", "--checkpoint", run_dir / "checkpoint.pt", "--dataset-path",
+    proc = run_script(script, ["--eval-only", "--checkpoint", run_dir / "checkpoint.pt", "--dataset-path",
                                "/nonexistent.zarr", "--eval-episodes", "2", "--num-envs", "2", "--max-episode-steps", "16",
                                "--num-threads", "1"],
                       cwd=elsewhere, tiny=False)
@@ -101,19 +105,21 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(pusht_zarr, tmp_pat
     assert evaluated["evaluations"][0]["scores"] == report["evaluations"][-1]["scores"]
 
 
+@each_script
 # ------------------------------------------------------------------------------------------------------ bad input
-def test_missing_dataset_path(tmp_path):
-    proc = run_script(SCRIPT, ["--dataset-path", tmp_path / "nope.zarr"], cwd=tmp_path)
+def test_missing_dataset_path(script, tmp_path):
+    proc = run_script(script, ["--dataset-path", tmp_path / "nope.zarr"], cwd=tmp_path)
     assert_clean_error(proc, "nope.zarr", "does not exist")
     assert not (tmp_path / "runs").exists()
 
 
-def test_no_dataset_anywhere_and_download_fails(tmp_path):
+@each_script
+def test_no_dataset_anywhere_and_download_fails(script, tmp_path):
     """A copy of the script with no data/ or ../shared/data beside it, and an unreachable download URL."""
     home = tmp_path / "project"
     home.mkdir()
-    shutil.copyfile(REPO / f"{SCRIPT}.py", home / f"{SCRIPT}.py")
-    proc = run_script(SCRIPT, ["--dataset-url", "http://127.0.0.1:9/pusht.zip"], cwd=home, script_dir=home)
+    shutil.copyfile(REPO / f"{script}.py", home / f"{script}.py")
+    proc = run_script(script, ["--dataset-url", "http://127.0.0.1:9/pusht.zip"], cwd=home, script_dir=home)
     line = assert_clean_error(proc, "no Push-T dataset found", "data/pusht/pusht_cchi_v7_replay.zarr",
                               "shared/data/pusht/pusht_cchi_v7_replay.zarr", "http://127.0.0.1:9/pusht.zip")
     assert "--dataset-path" in line
@@ -136,6 +142,7 @@ def _wrong_shape(path):
     root.create_array("data/state", shape=(len(state), 4), chunks=(64, 4), dtype="f4")[:] = state[:, :4]
 
 
+@each_script
 @pytest.mark.parametrize("damage,fragments", [
     (lambda p: shutil.rmtree(p / "data" / "keypoint"), ["'data/keypoint'"]),
     (lambda p: shutil.rmtree(p / "meta"), ["'meta/episode_ends'"]),
@@ -143,54 +150,84 @@ def _wrong_shape(path):
     (_wrong_shape, ["'data/state'", "shape"]),
     (lambda p: shutil.rmtree(p), ["does not exist"]),
 ], ids=["missing-key", "missing-meta", "missing-chunk", "wrong-shape", "gone"])
-def test_corrupt_zarr(small_zarr, tmp_path, damage, fragments):
+def test_corrupt_zarr(script, small_zarr, tmp_path, damage, fragments):
     path = _damaged_copy(small_zarr, tmp_path, damage)
-    proc = run_script(SCRIPT, ["--dataset-path", path], cwd=tmp_path)
+    proc = run_script(script, ["--dataset-path", path], cwd=tmp_path)
     assert_clean_error(proc, *fragments)
     assert not (tmp_path / "runs").exists()
 
 
-def test_not_a_zarr(tmp_path):
+@each_script
+def test_not_a_zarr(script, tmp_path):
     bogus = tmp_path / "bogus.zarr"
     bogus.write_text("not a zarr store")
-    proc = run_script(SCRIPT, ["--dataset-path", bogus], cwd=tmp_path)
+    proc = run_script(script, ["--dataset-path", bogus], cwd=tmp_path)
     assert_clean_error(proc, "bogus.zarr")
 
 
-@pytest.mark.parametrize("flags,fragments", [
-    (["--action-steps", "16"], ["--action-steps 16", "horizon - obs_steps + 1 = 15"]),
-    (["--d-model", "36", "--n-heads", "8"], ["--d-model 36", "--n-heads 8"]),
-    (["--d-model", "64", "--n-groups", "16"], ["GroupNorm", "d/8=8", "--n-groups 16"]),
-    (["--no-dit-blocks", "--no-cnn-decoder"], ["--no-dit-blocks", "--no-cnn-decoder"]),
-    (["--eval-only"], ["--checkpoint"]),
-    (["--resume", "missing.pt"], ["--resume missing.pt", "does not exist"]),
-], ids=["action-steps", "heads", "groupnorm", "no-network", "eval-only-no-ckpt", "resume-missing"])
-def test_incompatible_flags(pusht_zarr, tmp_path, flags, fragments):
-    proc = run_script(SCRIPT, ["--dataset-path", pusht_zarr, *flags], cwd=tmp_path)
+COMMON_BAD_FLAGS = [
+    ("eval-only-no-ckpt", ["--eval-only"], ["--checkpoint"]),
+    ("resume-missing", ["--resume", "missing.pt"], ["--resume missing.pt", "does not exist"]),
+    ("other-env", ["--env-id", "kitchen"], ["--env-id kitchen"]),
+]
+BAD_FLAGS = {
+    "dit1dlnet_pusht": [
+        ("action-steps", ["--action-steps", "16"], ["--action-steps 16", "horizon - obs_steps + 1 = 15"]),
+        ("heads", ["--d-model", "36", "--n-heads", "8"], ["--d-model 36", "--n-heads 8"]),
+        ("groupnorm", ["--d-model", "64", "--n-groups", "16"], ["GroupNorm", "d/8=8", "--n-groups 16"]),
+        ("no-network", ["--no-dit-blocks", "--no-cnn-decoder"], ["--no-dit-blocks", "--no-cnn-decoder"]),
+    ],
+    "diffusion_policy_unet": [
+        ("action-steps", ["--action-steps", "16"], ["--action-steps 16", "horizon - obs_steps + 1 = 15"]),
+        ("horizon", ["--horizon", "10"], ["--horizon 10", "divisible by 4", "--horizon 8"]),
+        ("groupnorm", ["--down-dims", "16", "32", "66"], ["GroupNorm", "16 32 66", "--n-groups 4"]),
+    ],
+    "diffusion_bc": [
+        ("action-steps", ["--action-steps", "2"], ["--action-steps 2", "--horizon 1"]),
+        ("heads", ["--network", "transformer", "--trans-dim", "30"], ["--trans-dim 30", "--n-heads 16"]),
+    ],
+}
+BAD_CASES = [pytest.param(script, flags, fragments, id=f"{script}-{name}")
+             for script in SCRIPTS for name, flags, fragments in COMMON_BAD_FLAGS + BAD_FLAGS[script]]
+
+
+@pytest.mark.parametrize("script,flags,fragments", BAD_CASES)
+def test_incompatible_flags(script, pusht_zarr, tmp_path, flags, fragments):
+    proc = run_script(script, ["--dataset-path", pusht_zarr, *flags], cwd=tmp_path)
     assert_clean_error(proc, *fragments)
     assert not (tmp_path / "runs").exists()
 
 
-def test_resume_with_a_different_architecture(pusht_zarr, tmp_path):
-    proc = run_script(SCRIPT, ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "2"], cwd=tmp_path)
+OTHER_ARCHITECTURE = {
+    "dit1dlnet_pusht": [(["--d-model", "64"], "--d-model 32 (you passed 64)"),
+                        (["--residual", "single"], "--residual triple (you passed single)")],
+    "diffusion_policy_unet": [(["--down-dims", "32", "64", "128"], "--down-dims (16, 32, 64) (you passed (32, 64, 128))")],
+    "diffusion_bc": [(["--hidden-dim", "64"], "--hidden-dim 32 (you passed 64)"),
+                     (["--network", "transformer"], "--network mlp-sieve (you passed transformer)")],
+}
+
+
+@each_script
+def test_resume_with_a_different_architecture(script, pusht_zarr, tmp_path):
+    proc = run_script(script, ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "2"], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     run_dir = only_run_dir(tmp_path)
     ckpt = run_dir / "checkpoint.pt"
     before = (ckpt.stat().st_mtime_ns, (run_dir / "eval.json").read_text())
-    for flags, fragment in ((["--d-model", "64"], "--d-model 32 (you passed 64)"),
-                            (["--residual", "single"], "--residual triple (you passed single)")):
-        proc = run_script(SCRIPT, ["--dataset-path", pusht_zarr, "--resume", ckpt, "--total-steps", "4", *flags],
+    for flags, fragment in OTHER_ARCHITECTURE[script]:
+        proc = run_script(script, ["--dataset-path", pusht_zarr, "--resume", ckpt, "--total-steps", "4", *flags],
                           cwd=tmp_path)
         assert_clean_error(proc, "different architecture", fragment)
-    proc = run_script(SCRIPT, ["--dataset-path", pusht_zarr, "--resume", run_dir / "eval.json"], cwd=tmp_path)
+    proc = run_script(script, ["--dataset-path", pusht_zarr, "--resume", run_dir / "eval.json"], cwd=tmp_path)
     assert_clean_error(proc, "not a readable checkpoint")
     assert (ckpt.stat().st_mtime_ns, (run_dir / "eval.json").read_text()) == before  # nothing overwritten
     assert len(list((tmp_path / "runs").iterdir())) == 1
 
 
-def test_nan_loss_stops_and_keeps_last_good_checkpoint(pusht_zarr, tmp_path):
-    # lr 10 without warm-up diverges within a few steps (at step 4 with these flags and seed)
-    proc = run_script(SCRIPT, ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "40",
+def test_diverging_training_stops_and_keeps_last_good_checkpoint(pusht_zarr, tmp_path):
+    # lr 10 without warm-up makes DiT1dLnet diverge within a few steps (at step 4 with these flags and seed)
+    script = "dit1dlnet_pusht"
+    proc = run_script(script, ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "40",
                                "--learning-rate", "10", "--lr-warmup-steps", "0", "--batch-size", "16"],
                       cwd=tmp_path)
     line = assert_clean_error(proc, "the loss became nan", "last good checkpoint")
@@ -199,3 +236,22 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(pusht_zarr, tmp_path):
     failed_at = int(line.split("at step ")[1].split(";")[0])
     assert ckpt["step"] < failed_at and f"step {ckpt['step']}" in line
     assert all(torch.isfinite(t).all() for t in ckpt["model"].values())
+
+
+@each_script
+def test_nan_loss_stops_without_touching_the_checkpoint(script, pusht_zarr, tmp_path):
+    """Resume from a copy of a good checkpoint whose weights hold a NaN: the first loss is NaN, the run stops with
+    one message, and the run's own checkpoint and eval.json stay as they were."""
+    flags = ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "6", "--eval-every", "2"]
+    proc = run_script(script, flags + ["--total-steps", "2"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    run_dir = only_run_dir(tmp_path)
+    good = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    poisoned = dict(good, model={k: v.clone() for k, v in good["model"].items()})
+    name = next(k for k, v in poisoned["model"].items() if v.is_floating_point() and v.numel() > 1)
+    poisoned["model"][name].view(-1)[0] = float("nan")
+    torch.save(poisoned, tmp_path / "poisoned.pt")
+    before = ((run_dir / "checkpoint.pt").read_bytes(), (run_dir / "eval.json").read_text())
+    proc = run_script(script, flags + ["--resume", tmp_path / "poisoned.pt"], cwd=tmp_path)
+    assert_clean_error(proc, "the loss became nan at step 3", "last good checkpoint, step 2")
+    assert ((run_dir / "checkpoint.pt").read_bytes(), (run_dir / "eval.json").read_text()) == before

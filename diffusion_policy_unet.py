@@ -1,0 +1,867 @@
+"""Diffusion Policy's CNN backbone (Chi et al., RSS 2023), the "chi_UNet1d" baseline of DiT1dLnet, in one file.
+
+A ConditionalUnet1D predicts the DDPM noise of a 16-step action chunk: a 1D temporal U-Net of
+ConditionalResidualBlock1D (Conv1d, GroupNorm, Mish, with FiLM from the observation and the diffusion step), two
+downsamplings, a middle, and two upsamplings with skip connections. Same data, diffusion, evaluation, logging and
+checkpoints as dit1dlnet_pusht.py; only the network and its flags differ.
+
+    python diffusion_policy_unet.py --seed 0      # the paper's recipe (GPU)
+    python diffusion_policy_unet.py --help        # every flag
+
+Benchmarks behind --env-id: pusht (gym-pusht, Diffusion Policy's human demonstrations).
+"""
+
+# ---------------------------------------------------------------------------------------------------------- imports
+import copy
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import tempfile
+import time
+import urllib.request
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import gymnasium as gym
+import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+import zarr
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+
+# -------------------------------------------------------------------------------------------------------------- Args
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda will be enabled by default"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "dit1dlnet"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to save mp4 videos of the first evaluation episodes to `runs/<run_name>/videos`"""
+    save_model: bool = False
+    """whether to save a checkpoint to `runs/<run_name>/checkpoint.pt` at every evaluation and at the end"""
+
+    # Algorithm specific arguments
+    env_id: str = "pusht"
+    """the benchmark; this file implements Push-T (gym_pusht/PushT-v0)"""
+    dataset_path: Optional[str] = None
+    """path of pusht_cchi_v7_replay.zarr (default: data/pusht/..., then ../shared/data/pusht/..., then download)"""
+    dataset_url: str = "https://diffusion-policy.cs.columbia.edu/data/training/pusht.zip"
+    """where the official dataset is downloaded from when no local copy is found"""
+    obs_type: Literal["keypoints", "state"] = "keypoints"
+    """keypoints: 9 block keypoints + agent xy (20 dims, Diffusion Policy low-dim); state: the 5-dim env state"""
+    max_train_episodes: Optional[int] = None
+    """train on a seeded random subset of this many episodes (Diffusion Policy used 90); default: all 206"""
+    horizon: int = 16
+    """length of the predicted action chunk (Table A1)"""
+    obs_steps: int = 2
+    """number of past observations the policy sees (Table A1)"""
+    action_steps: int = 8
+    """number of predicted actions executed before replanning (Table A1)"""
+    down_dims: tuple[int, ...] = (256, 512, 1024)
+    """channel widths of the U-Net levels (Diffusion Policy)"""
+    kernel_size: int = 5
+    """Conv1d kernel of the residual blocks (Diffusion Policy)"""
+    n_groups: int = 8
+    """GroupNorm groups of the residual blocks (Diffusion Policy)"""
+    step_embed_dim: int = 256
+    """width of the sinusoidal diffusion-step embedding (Diffusion Policy)"""
+    obs_embed_dim: int = 256
+    """width of the linear observation embedding (CleanDiffuser's state encoder)"""
+    diffusion_steps: int = 5
+    """DDPM steps K, for training and sampling (Table A1: 5 for Push-T, 50 otherwise)"""
+    total_steps: int = 1_000_000
+    """gradient steps (Table A1: 10^6)"""
+    batch_size: int = 256
+    """batch size (Table A1)"""
+    learning_rate: float = 1e-4
+    """AdamW learning rate (Table A1)"""
+    weight_decay: float = 1e-6
+    """AdamW weight decay (Diffusion Policy)"""
+    lr_warmup_steps: int = 500
+    """linear warm-up steps before the cosine decay (Diffusion Policy)"""
+    ema_power: float = 0.75
+    """EMA warm-up power: decay = 1 - (1 + step)^-power (Diffusion Policy's EMAModel)"""
+    ema_max_decay: float = 0.9999
+    """EMA decay cap (Diffusion Policy's EMAModel)"""
+    eval_every: int = 100_000
+    """evaluate (and checkpoint) every this many gradient steps; the final step is always evaluated"""
+    eval_episodes: int = 50
+    """episodes per evaluation (the standard protocol: 50)"""
+    eval_seed: int = 100_000
+    """seed of the first evaluation episode; episode i uses eval_seed + i (disjoint from the demonstrations)"""
+    num_envs: int = 50
+    """evaluation envs stepped together, with one batched denoising call per replanning step"""
+    max_episode_steps: int = 300
+    """step limit of an evaluation episode (Diffusion Policy: 300)"""
+    video_episodes: int = 3
+    """with --capture-video, how many of the first evaluation episodes to record"""
+    eval_only: bool = False
+    """evaluate --checkpoint and exit (no dataset needed)"""
+    checkpoint: Optional[str] = None
+    """checkpoint to evaluate with --eval-only"""
+    resume: Optional[str] = None
+    """continue training from this checkpoint (pass the same flags as the original run)"""
+    keep_checkpoints: bool = False
+    """with --save-model, also keep checkpoint_<step>.pt of every evaluation (for re-evaluating later)"""
+    log_every: int = 100
+    """log the loss to TensorBoard every this many steps"""
+    num_threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+
+
+# Architecture flags: a checkpoint can only be resumed or evaluated by a network built from the same values.
+ARCH_KEYS = ("obs_type", "horizon", "obs_steps", "action_steps", "down_dims", "kernel_size", "n_groups",
+             "step_embed_dim", "obs_embed_dim", "diffusion_steps")
+
+
+class UserError(Exception):
+    """A problem with the user's input: reported as one line, without a traceback."""
+
+
+def fail(message: str):
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def check_args(args: Args):
+    """Reject flag combinations that cannot work, before any work starts."""
+    if args.env_id != "pusht":
+        raise UserError(f"--env-id {args.env_id} is not supported by this file; use --env-id pusht")
+    if args.obs_steps < 1 or args.action_steps < 1 or args.horizon < 1:
+        raise UserError("--horizon, --obs-steps and --action-steps must all be at least 1")
+    if args.action_steps > args.horizon - args.obs_steps + 1:
+        raise UserError(f"--action-steps {args.action_steps} does not fit: the executed actions start at index "
+                        f"obs_steps-1={args.obs_steps - 1}, so action_steps must be <= horizon - obs_steps + 1 = "
+                        f"{args.horizon - args.obs_steps + 1}")
+    if args.horizon % 4 != 0:
+        raise UserError(f"--horizon {args.horizon} must be divisible by 4: the U-Net halves it twice and "
+                        f"doubles it back (try --horizon {max(4, args.horizon // 4 * 4)})")
+    if len(args.down_dims) < 1 or any(w % args.n_groups != 0 for w in args.down_dims):
+        raise UserError(f"GroupNorm cannot split --down-dims {' '.join(map(str, args.down_dims))} into --n-groups "
+                        f"{args.n_groups}; every width must be a multiple of it")
+    if args.kernel_size % 2 == 0:
+        raise UserError(f"--kernel-size {args.kernel_size} must be odd so the convolutions keep the horizon")
+    if args.step_embed_dim % 2 != 0 or args.step_embed_dim < 4:
+        raise UserError(f"--step-embed-dim {args.step_embed_dim} must be even and at least 4")
+    if args.diffusion_steps < 1:
+        raise UserError("--diffusion-steps must be at least 1")
+    if args.batch_size < 1 or args.total_steps < 1 or args.eval_every < 1:
+        raise UserError("--batch-size, --total-steps and --eval-every must be at least 1")
+    if args.eval_episodes < 1 or args.num_envs < 1:
+        raise UserError("--eval-episodes and --num-envs must be at least 1")
+    if args.eval_only and args.checkpoint is None:
+        raise UserError("--eval-only needs --checkpoint PATH")
+    if args.eval_only and args.resume is not None:
+        raise UserError("--eval-only and --resume exclude each other; pass --checkpoint PATH with --eval-only")
+    for flag, path in (("--checkpoint", args.checkpoint), ("--resume", args.resume)):
+        if path is not None and not os.path.isfile(path):
+            raise UserError(f"{flag} {path} does not exist")
+
+
+# ------------------------------------------------------------------------------------------------------ environment
+# The dataset's 9 keypoints are fixed points of the T block, in the block's frame (pixels), moved rigidly by the block
+# pose. These values are the median of R(-angle) (keypoint - position) over the 25,650 dataset frames; the unit test
+# `test_keypoints_match_dataset` re-derives them.
+KEYPOINTS_LOCAL = np.array([
+    [9.269787, 90.040974], [-60.983472, -1.186730], [60.912755, -1.393363],
+    [-0.270504, 25.543625], [-14.064927, 122.815854], [39.002738, 32.857404],
+    [-39.966414, 32.729655], [-16.824344, 62.863179], [23.541461, -1.700288],
+], dtype=np.float64)
+
+
+def block_keypoints(block_pose: np.ndarray) -> np.ndarray:
+    """(N, 3) block [x, y, angle] -> (N, 9, 2) keypoints in pixels."""
+    cos, sin = np.cos(block_pose[:, 2:3]), np.sin(block_pose[:, 2:3])  # (N, 1)
+    x, y = KEYPOINTS_LOCAL[None, :, 0], KEYPOINTS_LOCAL[None, :, 1]  # (1, 9)
+    rotated = np.stack([cos * x - sin * y, sin * x + cos * y], axis=-1)  # (N, 9, 2)
+    return block_pose[:, None, :2] + rotated
+
+
+def state_to_obs(state: np.ndarray, obs_type: str) -> np.ndarray:
+    """(N, 5) [agent_x, agent_y, block_x, block_y, block_angle] -> (N, obs_dim) policy observation.
+
+    keypoints: [9 keypoints flattened (18), agent xy (2)], the order of Diffusion Policy's PushTLowdimDataset.
+    """
+    if obs_type == "state":
+        return state.astype(np.float32)
+    keypoints = block_keypoints(state[:, 2:5]).reshape(len(state), 18)  # (N, 18)
+    return np.concatenate([keypoints, state[:, :2]], axis=-1).astype(np.float32)  # (N, 20)
+
+
+def dims_of(args) -> tuple:
+    """(obs_dim, action_dim) of the policy; the action is the agent's absolute target position in pixels."""
+    return (20 if args.obs_type == "keypoints" else 5), 2
+
+
+def make_env(max_episode_steps: int):
+    def thunk():
+        # obs_type="state" gives the exact simulator pose; `state_to_obs` turns it into the policy's observation.
+        return gym.make("gym_pusht/PushT-v0", obs_type="state", render_mode="rgb_array",
+                        max_episode_steps=max_episode_steps, visualization_width=256, visualization_height=256)
+    return thunk
+
+
+def set_pusht_state(env, state):
+    """Put an unwrapped PushTEnv in a dataset state exactly.
+
+    The block's angle is set before its position: pymunk rotates bodies about their centre of gravity, so setting
+    the angle last (as gym-pusht's `reset_to_state` does) moves the block away from the recorded pose.
+    """
+    env.agent.position = list(state[:2])
+    env.block.angle = float(state[4])
+    env.block.position = list(state[2:4])
+    env.space.step(env.dt)
+
+
+# ------------------------------------------------------------------------------------------------------------- data
+DATASET_RELPATH = "pusht/pusht_cchi_v7_replay.zarr"
+
+
+def locate_dataset(args: Args) -> str:
+    """--dataset-path, then data/pusht/..., then ../shared/data/pusht/..., then the official download."""
+    if args.dataset_path is not None:
+        if not os.path.exists(args.dataset_path):
+            raise UserError(f"--dataset-path {args.dataset_path} does not exist")
+        return args.dataset_path
+    roots = []
+    for base in (Path.cwd(), Path(__file__).resolve().parent):
+        for root in (base / "data", base.parent / "shared" / "data"):
+            if root not in roots:
+                roots.append(root)
+    for root in roots:
+        if (root / DATASET_RELPATH).exists():
+            return str(root / DATASET_RELPATH)
+    target_root = Path(__file__).resolve().parent / "data"
+    try:
+        download_dataset(args.dataset_url, target_root)
+    except Exception as exc:  # any network or archive failure ends in the same clear message
+        tried = ", ".join(str(root / DATASET_RELPATH) for root in roots)
+        raise UserError(f"no Push-T dataset found (tried {tried}) and downloading {args.dataset_url} failed "
+                        f"({type(exc).__name__}: {exc}); download pusht.zip by hand and pass --dataset-path")
+    return str(target_root / DATASET_RELPATH)
+
+
+def download_dataset(url: str, target_root: Path):
+    """Download pusht.zip with a progress bar and unpack it into target_root (it holds pusht/*.zarr)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        archive = os.path.join(tmp, "pusht.zip")
+        with urllib.request.urlopen(url, timeout=30) as response, open(archive, "wb") as out:
+            total = int(response.headers.get("Content-Length") or 0)
+            with tqdm(total=total, unit="B", unit_scale=True, desc="downloading pusht.zip") as bar:
+                while chunk := response.read(1 << 20):
+                    out.write(chunk)
+                    bar.update(len(chunk))
+        with zipfile.ZipFile(archive) as zf:
+            zf.extractall(tmp)
+        found = list(Path(tmp).rglob("pusht_cchi_v7_replay.zarr"))
+        if not found:
+            raise RuntimeError("the archive holds no pusht_cchi_v7_replay.zarr")
+        (target_root / "pusht").mkdir(parents=True, exist_ok=True)
+        shutil.move(str(found[0]), str(target_root / DATASET_RELPATH))
+
+
+def load_pusht_zarr(path: str) -> dict:
+    """Read and validate Diffusion Policy's replay buffer: data/{state,action,keypoint}, meta/episode_ends."""
+    try:
+        root = zarr.open_group(path, mode="r")
+    except Exception as exc:
+        raise UserError(f"{path} is not a readable zarr group ({type(exc).__name__}); re-download the dataset")
+    expected = {"data/state": (5,), "data/action": (2,), "data/keypoint": (9, 2), "meta/episode_ends": ()}
+    arrays = {}
+    for key, tail in expected.items():
+        try:
+            array = root[key]
+        except Exception:
+            raise UserError(f"{path} has no '{key}' array; the dataset is incomplete, re-download it")
+        if tuple(array.shape[1:]) != tail:
+            raise UserError(f"{path}: '{key}' has shape {tuple(array.shape)}, expected (N, {', '.join(map(str, tail))})"
+                            .replace(", )", ")"))
+        # zarr silently fills a missing chunk with the fill value; count them instead.
+        if array.nchunks_initialized != array.nchunks:
+            raise UserError(f"{path}: '{key}' is missing {array.nchunks - array.nchunks_initialized} of its "
+                            f"{array.nchunks} chunks; the dataset is incomplete, re-download it")
+        try:
+            arrays[key.split("/")[1]] = np.asarray(array[:])
+        except Exception as exc:
+            raise UserError(f"{path}: '{key}' cannot be read ({type(exc).__name__}); the dataset is corrupt")
+    n = len(arrays["state"])
+    ends = arrays["episode_ends"].astype(np.int64)
+    if len(arrays["action"]) != n or len(arrays["keypoint"]) != n:
+        raise UserError(f"{path}: state, action and keypoint have different lengths "
+                        f"({n}, {len(arrays['action'])}, {len(arrays['keypoint'])})")
+    if len(ends) == 0 or ends[-1] != n or np.any(np.diff(ends) <= 0) or ends[0] <= 0:
+        raise UserError(f"{path}: meta/episode_ends must increase strictly and end at {n}")
+    for key in ("state", "action", "keypoint"):
+        if not np.isfinite(arrays[key]).all():
+            raise UserError(f"{path}: '{key}' contains NaN or inf values; the dataset is corrupt")
+    arrays["episode_ends"] = ends
+    return arrays
+
+
+def load_dataset(args) -> dict:
+    """The training data of the benchmark: per-frame observations and actions, and each episode's end index."""
+    data = load_pusht_zarr(locate_dataset(args))
+    return {"obs": state_to_obs(data["state"], args.obs_type), "action": data["action"].astype(np.float32),
+            "episode_ends": data["episode_ends"]}
+
+
+def select_episodes(episode_ends: np.ndarray, max_episodes: Optional[int], seed: int) -> np.ndarray:
+    """Indices of the training episodes: all of them, or a seeded random subset (Diffusion Policy's max_train_episodes)."""
+    n = len(episode_ends)
+    if max_episodes is None or max_episodes >= n:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, size=max_episodes, replace=False))
+
+
+def make_windows(episode_ends: np.ndarray, episodes: np.ndarray, horizon: int, pad_before: int,
+                 pad_after: int) -> np.ndarray:
+    """(num_windows, horizon) frame indices of every training window.
+
+    Windows start from `pad_before` frames before an episode to `pad_after` frames past its last full window; a frame
+    outside the episode repeats the episode's first or last frame (Diffusion Policy's SequenceSampler). With
+    pad_before = obs_steps - 1 the first action of an episode is also the first executed one; with
+    pad_after = action_steps - 1 the last executed action can be the episode's last.
+    """
+    starts = np.concatenate([[0], episode_ends[:-1]])
+    windows = []
+    for ep in episodes:
+        start, end = starts[ep], episode_ends[ep]
+        length = end - start
+        first = np.arange(-pad_before, length - horizon + pad_after + 1)  # window starts, relative to the episode
+        if len(first) == 0:
+            continue
+        frames = np.clip(first[:, None] + np.arange(horizon)[None, :], 0, length - 1)  # (W, horizon)
+        windows.append(start + frames)
+    return np.concatenate(windows).astype(np.int64)
+
+
+class Normalizer(nn.Module):
+    """Per-dimension min-max scaling to [-1, 1] (Diffusion Policy's "limits" normalizer), kept in the checkpoint."""
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor, eps: float = 1e-4):
+        super().__init__()
+        span = high - low
+        constant = span < eps  # a constant dimension maps to 0
+        scale = torch.where(constant, torch.ones_like(span), 2.0 / span.clamp_min(eps))
+        offset = torch.where(constant, -low, -1.0 - scale * low)
+        self.register_buffer("low", low.clone())
+        self.register_buffer("high", high.clone())
+        self.register_buffer("scale", scale)
+        self.register_buffer("offset", offset)
+
+    @classmethod
+    def fit(cls, x: torch.Tensor) -> "Normalizer":
+        flat = x.reshape(-1, x.shape[-1])
+        return cls(flat.min(0).values, flat.max(0).values)
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.scale + self.offset
+
+    def unnormalize(self, y: torch.Tensor) -> torch.Tensor:
+        return (y - self.offset) / self.scale
+
+
+# ---------------------------------------------------------------------------------------------------------- network
+class SinusoidalPosEmb(nn.Module):
+    """Transformer sinusoidal embedding of the diffusion step (as in DDPM and Diffusion Policy)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        freqs = torch.exp(-math.log(10000) * torch.arange(half, device=k.device) / (half - 1))
+        angles = k.float()[:, None] * freqs[None, :]  # (B, dim/2)
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)  # (B, dim)
+
+
+class Conv1dBlock(nn.Module):
+    """Conv1d -> GroupNorm -> Mish (Diffusion Policy)."""
+
+    def __init__(self, in_ch: int, out_ch: int, kernel_size: int, n_groups: int):
+        super().__init__()
+        self.block = nn.Sequential(nn.Conv1d(in_ch, out_ch, kernel_size, padding=kernel_size // 2),
+                                   nn.GroupNorm(n_groups, out_ch), nn.Mish())
+
+    def forward(self, x):
+        return self.block(x)
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    """Two Conv1dBlocks, channel-wise FiLM (scale and bias) from the condition after the first, and a 1x1 conv on the
+    residual path wherever the width changes (Diffusion Policy)."""
+
+    def __init__(self, in_ch: int, out_ch: int, cond_dim: int, kernel_size: int, n_groups: int):
+        super().__init__()
+        self.conv1 = Conv1dBlock(in_ch, out_ch, kernel_size, n_groups)
+        self.conv2 = Conv1dBlock(out_ch, out_ch, kernel_size, n_groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * out_ch))
+        self.skip = nn.Conv1d(in_ch, out_ch, 1) if in_ch != out_ch else nn.Identity()
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        h = self.conv1(x)  # (B, out, T)
+        scale, bias = self.film(c)[:, :, None].chunk(2, dim=1)  # each (B, out, 1)
+        h = self.conv2(scale * h + bias)
+        return h + self.skip(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """Diffusion Policy's noise-prediction U-Net eps(A^k, k, O): (B, H, Da), (B,), (B, To, Do) -> (B, H, Da).
+
+    Condition c = [MLP(sinusoidal(k)) ; Linear(flatten(O))], 256 + 256 wide by default. With down_dims (256, 512,
+    1024) the sequence goes
+
+        Da --(2 blocks)--> 256 --down--> 512 (H/2) --down--> 1024 (H/4) --(2 middle blocks)--> 1024
+           <--final conv-- 256 <--up---- 512 (H/2) <--up---- 1024 (H/4), each up level fed [x ; skip]
+
+    Downsampling is a stride-2 Conv1d(3), upsampling a ConvTranspose1d(4, stride 2), so the horizon must be a
+    multiple of 4.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, obs_steps: int, down_dims=(256, 512, 1024),
+                 kernel_size: int = 5, n_groups: int = 8, step_embed_dim: int = 256, obs_embed_dim: int = 256):
+        super().__init__()
+        self.step_mlp = nn.Sequential(SinusoidalPosEmb(step_embed_dim), nn.Linear(step_embed_dim, 4 * step_embed_dim),
+                                      nn.Mish(), nn.Linear(4 * step_embed_dim, step_embed_dim))
+        self.obs_embed = nn.Linear(obs_steps * obs_dim, obs_embed_dim)
+        cond_dim = step_embed_dim + obs_embed_dim
+        dims = [action_dim, *down_dims]
+        levels = list(zip(dims[:-1], dims[1:]))  # [(Da, 256), (256, 512), (512, 1024)]
+
+        def block(i, o):
+            return ConditionalResidualBlock1D(i, o, cond_dim, kernel_size, n_groups)
+        self.down = nn.ModuleList()
+        for index, (dim_in, dim_out) in enumerate(levels):
+            last = index == len(levels) - 1
+            self.down.append(nn.ModuleList([block(dim_in, dim_out), block(dim_out, dim_out),
+                                            nn.Conv1d(dim_out, dim_out, 3, 2, 1) if not last else nn.Identity()]))
+        self.mid = nn.ModuleList([block(down_dims[-1], down_dims[-1]), block(down_dims[-1], down_dims[-1])])
+        self.up = nn.ModuleList()
+        for dim_in, dim_out in reversed(levels[1:]):  # [(512, 1024), (256, 512)]
+            self.up.append(nn.ModuleList([block(2 * dim_out, dim_in), block(dim_in, dim_in),
+                                          nn.ConvTranspose1d(dim_in, dim_in, 4, 2, 1)]))
+        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
+                                   nn.Conv1d(down_dims[0], action_dim, 1))
+
+    def forward(self, noisy_actions: torch.Tensor, k: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        c = torch.cat([self.step_mlp(k), self.obs_embed(obs.flatten(1))], dim=-1)  # (B, cond_dim)
+        x = noisy_actions.transpose(1, 2)  # (B, Da, H): convolve over time
+        skips = []
+        for block1, block2, downsample in self.down:
+            x = block2(block1(x, c), c)
+            skips.append(x)
+            x = downsample(x)  # (B, w, H / 2^level)
+        for mid_block in self.mid:
+            x = mid_block(x, c)
+        for block1, block2, upsample in self.up:
+            x = torch.cat([x, skips.pop()], dim=1)  # (B, 2w, T)
+            x = upsample(block2(block1(x, c), c))
+        return self.final(x).transpose(1, 2)  # (B, H, Da)
+
+
+def build_model(args, obs_dim: int, action_dim: int) -> ConditionalUnet1D:
+    return ConditionalUnet1D(obs_dim, action_dim, args.obs_steps, tuple(args.down_dims), args.kernel_size,
+                             args.n_groups, args.step_embed_dim, args.obs_embed_dim)
+
+
+# -------------------------------------------------------------------------------------------------------- diffusion
+def cosine_betas(num_steps: int, max_beta: float = 0.999) -> torch.Tensor:
+    """The squaredcos_cap_v2 schedule (Nichol & Dhariwal 2021): alpha_bar(t) = cos²((t + 0.008) / 1.008 · π/2)."""
+    def alpha_bar(t):
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+    betas = [min(1 - alpha_bar((i + 1) / num_steps) / alpha_bar(i / num_steps), max_beta) for i in range(num_steps)]
+    return torch.tensor(betas, dtype=torch.float64)
+
+
+class DDPM:
+    """DDPM with epsilon prediction. Steps are 0-indexed: k = 0 .. K-1, with alpha_bar_{-1} = 1."""
+
+    def __init__(self, num_steps: int, device):
+        self.num_steps = num_steps
+        betas = cosine_betas(num_steps)
+        alphas = 1 - betas
+        alpha_bars = torch.cumprod(alphas, dim=0)
+        alpha_bars_prev = torch.cat([torch.ones(1, dtype=torch.float64), alpha_bars[:-1]])
+        as_f32 = lambda t: t.float().to(device)  # noqa: E731  (the schedule is computed in float64)
+        self.betas, self.alphas, self.alpha_bars = as_f32(betas), as_f32(alphas), as_f32(alpha_bars)
+        self.alpha_bars_prev = as_f32(alpha_bars_prev)
+        # posterior q(x_{k-1} | x_k, x_0) = N(coef_x0 · x_0 + coef_xk · x_k, variance)
+        self.coef_x0 = as_f32(betas * alpha_bars_prev.sqrt() / (1 - alpha_bars))
+        self.coef_xk = as_f32((1 - alpha_bars_prev) * alphas.sqrt() / (1 - alpha_bars))
+        self.variance = as_f32((betas * (1 - alpha_bars_prev) / (1 - alpha_bars)).clamp_min(1e-20))
+
+    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Eq. (2): x_k = sqrt(alpha_bar_k) x_0 + sqrt(1 - alpha_bar_k) eps."""
+        ab = self.alpha_bars[k].view(-1, *([1] * (x0.dim() - 1)))
+        return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+
+    def loss(self, model, x0, obs, generator):
+        """Eq. (4): MSE between the sampled noise and the network's prediction, at a uniformly drawn step."""
+        noise = torch.randn(x0.shape, generator=generator, device=x0.device)
+        k = torch.randint(0, self.num_steps, (x0.shape[0],), generator=generator, device=x0.device)
+        return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs), noise)
+
+    def step(self, eps: torch.Tensor, k: int, x_k: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """One ancestral step x_k -> x_{k-1}: eq. (7)'s x0 estimate, clipped to [-1, 1], then the posterior mean
+        plus sqrt(variance) noise (no noise at the last step, k = 0)."""
+        x0 = ((x_k - (1 - self.alpha_bars[k]).sqrt() * eps) / self.alpha_bars[k].sqrt()).clamp(-1, 1)
+        mean = self.coef_x0[k] * x0 + self.coef_xk[k] * x_k
+        return mean + self.variance[k].sqrt() * noise if k > 0 else mean
+
+    @torch.no_grad()
+    def sample(self, model, obs: torch.Tensor, horizon: int, action_dim: int, generator) -> torch.Tensor:
+        """Draw normalized action chunks (B, H, Da) for observations (B, To, Do), through every step K-1 .. 0."""
+        shape = (obs.shape[0], horizon, action_dim)
+        x = torch.randn(shape, generator=generator, device=obs.device)
+        for k in reversed(range(self.num_steps)):
+            ks = torch.full((shape[0],), k, device=obs.device, dtype=torch.long)
+            noise = torch.randn(shape, generator=generator, device=obs.device)
+            x = self.step(model(x, ks, obs), k, x, noise)
+        return x
+
+
+# ------------------------------------------------------------------------------------------------------- evaluation
+@torch.no_grad()
+def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str] = None, desc: str = "eval"):
+    """Roll out the policy in `args.eval_episodes` episodes, `args.num_envs` at a time, with receding horizon control.
+
+    Each replanning step feeds the last `obs_steps` observations and executes `action_steps` of the `horizon`
+    predicted actions, starting with the one aligned to the newest observation (index obs_steps - 1):
+
+        time:        t-1   t    t+1  t+2  ...  t+7  t+8  ...  t+14
+        obs in:      o     o                                          obs_steps = 2 (o_{t-1}, o_t)
+        predicted:   a     a    a    a    ...  a    a    ...  a       horizon = 16 (a_{t-1} .. a_{t+14})
+        executed:          x    x    x    ...  x                      action_steps = 8 (a_t .. a_{t+7})
+
+    Then the newest 2 observations are fed again at time t+8. At the start of an episode the first observation is
+    repeated to fill the history, as the training windows repeat the first frame.
+
+    Returns per-episode seeds, scores (max over the episode of clip(coverage / 0.95, 0, 1)) and successes
+    (coverage > 0.95 at some step), plus the mean inference time per batched chunk and per batch-1 chunk.
+    """
+    model.eval()
+    generator = torch.Generator(device=device).manual_seed(args.eval_seed)  # eval never touches the training RNG
+    num_envs = min(args.num_envs, args.eval_episodes)
+    seeds = [args.eval_seed + i for i in range(args.eval_episodes)]
+    scores, successes, chunk_ms = [], [], []
+    envs = gym.vector.SyncVectorEnv([make_env(args.max_episode_steps) for _ in range(num_envs)])
+    bar = tqdm(total=args.eval_episodes, desc=desc, leave=False)
+    for first in range(0, args.eval_episodes, num_envs):
+        round_seeds = seeds[first:first + num_envs]
+        n = len(round_seeds)
+        state, _ = envs.reset(seed=round_seeds + [None] * (num_envs - n))
+        obs = state_to_obs(state, args.obs_type)  # (N, Do)
+        history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (N, To, Do)
+        done = np.zeros(num_envs, dtype=bool)
+        done[n:] = True  # padding envs of a short last round
+        best = np.zeros(num_envs)
+        success = np.zeros(num_envs, dtype=bool)
+        recorded = [i for i in range(min(n, args.video_episodes if video_dir else 0))]
+        frames = {i: [envs.envs[i].render()] for i in recorded}
+        t = 0
+        while t < args.max_episode_steps and not done.all():
+            start = time.perf_counter()
+            obs_t = normalizer["obs"].normalize(torch.as_tensor(history, device=device))
+            chunk = diffusion.sample(model, obs_t, args.horizon, normalizer["action"].scale.numel(), generator)
+            chunk = normalizer["action"].unnormalize(chunk).cpu().numpy()  # (N, H, Da)
+            if not np.isfinite(chunk[~done]).all():
+                raise UserError("the policy produced non-finite actions; the weights have diverged")
+            chunk_ms.append((time.perf_counter() - start) * 1000)
+            for action in chunk[:, args.obs_steps - 1:args.obs_steps - 1 + args.action_steps].transpose(1, 0, 2):
+                state, reward, terminated, truncated, _ = envs.step(action)  # action: (N, Da)
+                live = ~done
+                best[live] = np.maximum(best[live], reward[live])
+                success[live] |= terminated[live]  # gym-pusht terminates exactly when coverage > 0.95
+                for i in recorded:
+                    if live[i]:
+                        frames[i].append(envs.envs[i].render())
+                done |= live & (terminated | truncated)
+                history = np.concatenate([history[:, 1:], state_to_obs(state, args.obs_type)[:, None]], axis=1)
+                t += 1
+                if t >= args.max_episode_steps or done.all():
+                    break
+        scores.extend(best[:n].tolist())
+        successes.extend(success[:n].tolist())
+        for i in recorded:
+            import imageio.v2 as imageio  # only needed for videos
+            os.makedirs(video_dir, exist_ok=True)
+            imageio.mimsave(os.path.join(video_dir, f"episode_{round_seeds[i]}.mp4"), frames[i], fps=10)
+        bar.update(n)
+    bar.close()
+    envs.close()
+    # Latency of one action chunk for a single env, the deployment case.
+    single = normalizer["obs"].normalize(torch.as_tensor(history[:1], device=device))
+    single_ms = []
+    for _ in range(5):
+        start = time.perf_counter()
+        diffusion.sample(model, single, args.horizon, normalizer["action"].scale.numel(), generator).cpu()
+        single_ms.append((time.perf_counter() - start) * 1000)
+    model.train()
+    return {"seeds": seeds, "scores": scores, "successes": successes,
+            "score": float(np.mean(scores)), "success_rate": float(np.mean(successes)),
+            "inference_ms_batch": float(np.median(chunk_ms)), "inference_ms_batch1": float(np.median(single_ms[1:]))}
+
+
+def summarize(history: list) -> dict:
+    """The paper's LAST (final evaluation) and MAX (best of the last 10 evaluations)."""
+    last, window = history[-1], history[-10:]
+    return {"last_step": last["step"], "last_score": last["score"], "last_success_rate": last["success_rate"],
+            "max_score": max(e["score"] for e in window), "max_success_rate": max(e["success_rate"] for e in window)}
+
+
+def write_json(path: str, payload):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(payload, f, indent=2)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(path: str, payload: dict):
+    """Write atomically, so an interrupted save never leaves a broken checkpoint behind."""
+    tmp = path + ".tmp"
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str) -> dict:
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise UserError(f"{path} is not a readable checkpoint ({type(exc).__name__})")
+    missing = [k for k in ("model", "ema", "optimizer", "lr_scheduler", "step", "rng", "normalizer", "args")
+               if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise UserError(f"{path} is not a checkpoint of this script (missing {', '.join(missing)})")
+    return ckpt
+
+
+def check_same_architecture(args: Args, ckpt: dict, path: str):
+    saved = ckpt["args"]
+    diffs = [f"--{k.replace('_', '-')} {saved.get(k)} (you passed {getattr(args, k)})"
+             for k in ARCH_KEYS if saved.get(k) != getattr(args, k)]
+    if diffs:
+        raise UserError(f"{path} was trained with a different architecture: {'; '.join(diffs)}; "
+                        f"pass the original run's flags with --resume")
+
+
+# ------------------------------------------------------------------------------------------------------------- main
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        check_args(args)
+        ckpt = None
+        if args.eval_only:
+            ckpt = load_checkpoint(args.checkpoint)
+            for key in ARCH_KEYS:  # the network comes from the checkpoint, the evaluation settings from the flags
+                setattr(args, key, ckpt["args"][key])
+        elif args.resume is not None:
+            ckpt = load_checkpoint(args.resume)
+            check_same_architecture(args, ckpt, args.resume)
+        data = None
+        if not args.eval_only:
+            data = load_dataset(args)
+    except UserError as exc:
+        fail(str(exc))
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    if args.num_threads > 0:
+        torch.set_num_threads(args.num_threads)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    if ckpt is not None and args.resume is not None:
+        run_name = ckpt["args"]["run_name"]  # a resumed run continues in its own folder
+    else:
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        if args.eval_only:
+            run_name += "__eval"
+    run_dir = os.path.join("runs", run_name)
+    if ckpt is None or args.eval_only:
+        if os.path.exists(run_dir):
+            fail(f"{run_dir} already exists; wait a second and start again")
+    os.makedirs(run_dir, exist_ok=True)
+
+    obs_dim, action_dim = dims_of(args)
+    model = build_model(args, obs_dim, action_dim).to(device)
+    ema = copy.deepcopy(model).requires_grad_(False)
+    n_params = sum(p.numel() for p in model.parameters())
+    print(f"ConditionalUnet1D: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, action {action_dim}, "
+          f"horizon {args.horizon})")
+    diffusion = DDPM(args.diffusion_steps, device)
+
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(run_dir)
+    writer.add_text("hyperparameters",
+                    "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{k}|{v}|" for k, v in vars(args).items()])))
+    writer.add_scalar("charts/num_parameters", n_params, 0)
+    eval_path = os.path.join(run_dir, "eval.json")
+    video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
+
+    if args.eval_only:
+        normalizer = {k: Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
+        ema.load_state_dict(ckpt["ema"])
+        result = evaluate(ema, normalizer, diffusion, args, device, video_dir)
+        result["step"] = ckpt["step"]
+        result["checkpoint"] = args.checkpoint
+        write_json(eval_path, {"evaluations": [result], "summary": summarize([result])})
+        writer.add_scalar("eval/score", result["score"], ckpt["step"])
+        writer.add_scalar("eval/success_rate", result["success_rate"], ckpt["step"])
+        writer.close()
+        print(f"eval-only step={ckpt['step']} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
+              f"({args.eval_episodes} episodes, seeds {args.eval_seed}..) -> {eval_path}")
+        raise SystemExit(0)
+
+    # Data: the whole low-dim dataset lives on the device; batches are gathered by index.
+    episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
+    windows = make_windows(data["episode_ends"], episodes, args.horizon, args.obs_steps - 1, args.action_steps - 1)
+    obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
+    action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
+    used_frames = torch.as_tensor(np.unique(windows), device=device)
+    normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
+                  "action": Normalizer.fit(action_all[used_frames]).to(device)}
+    obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
+    windows = torch.as_tensor(windows, device=device)
+    print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
+
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, betas=(0.95, 0.999),
+                                  weight_decay=args.weight_decay)
+
+    def lr_lambda(step):  # linear warm-up, then cosine decay to 0 (Diffusion Policy)
+        if step < args.lr_warmup_steps:
+            return (step + 1) / (args.lr_warmup_steps + 1)
+        progress = (step - args.lr_warmup_steps) / max(1, args.total_steps - args.lr_warmup_steps)
+        return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+    lr_scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
+    generator = torch.Generator(device=device).manual_seed(args.seed)  # batches, noise and steps all draw from this
+
+    step, history = 0, []
+    if ckpt is not None:
+        for key, value in ckpt["normalizer"].items():
+            if not (torch.equal(value["low"], normalizer[key].low.cpu())
+                    and torch.equal(value["high"], normalizer[key].high.cpu())):
+                fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
+                     f"the dataset and --max-train-episodes of the original run")
+        try:
+            model.load_state_dict(ckpt["model"])
+            ema.load_state_dict(ckpt["ema"])
+        except RuntimeError as exc:
+            fail(f"{args.resume} does not fit this network ({str(exc).splitlines()[0]})")
+        optimizer.load_state_dict(ckpt["optimizer"])
+        lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
+        step = ckpt["step"]
+        generator.set_state(ckpt["rng"]["generator"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        np.random.set_state(ckpt["rng"]["numpy"])
+        random.setstate(ckpt["rng"]["python"])
+        if os.path.exists(eval_path):
+            with open(eval_path) as f:
+                history = [e for e in json.load(f)["evaluations"] if e["step"] <= step]
+        print(f"resumed {args.resume} at step {step}")
+
+    def checkpoint_payload():
+        return {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+                "lr_scheduler": lr_scheduler.state_dict(), "step": step,
+                "rng": {"generator": generator.get_state(), "torch": torch.get_rng_state(),
+                        "numpy": np.random.get_state(), "python": random.getstate()},
+                "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
+                "args": {**asdict(args), "run_name": run_name}, "num_parameters": n_params}
+
+    saved_step = ckpt["step"] if ckpt is not None else None
+
+    def kept_checkpoint():
+        if saved_step is None:
+            return "no checkpoint was saved" + ("" if args.save_model else "; --save-model keeps one")
+        return f"the last good checkpoint, step {saved_step}, is kept in {run_dir}/checkpoint.pt"
+
+    def run_evaluation():
+        global saved_step
+        result = evaluate(ema, normalizer, diffusion, args, device, video_dir and os.path.join(video_dir, str(step)),
+                          desc=f"eval @ {step}")
+        result["step"] = step
+        history.append(result)
+        write_json(eval_path, {"evaluations": history, "summary": summarize(history)})
+        writer.add_scalar("eval/score", result["score"], step)
+        writer.add_scalar("eval/success_rate", result["success_rate"], step)
+        writer.add_scalar("perf/inference_ms_per_chunk_batch1", result["inference_ms_batch1"], step)
+        writer.add_scalar(f"perf/inference_ms_per_chunk_batch{min(args.num_envs, args.eval_episodes)}",
+                          result["inference_ms_batch"], step)
+        tqdm.write(f"step={step} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
+                   f"inference={result['inference_ms_batch1']:.1f} ms/chunk")
+        if args.save_model:
+            path = os.path.join(run_dir, "checkpoint.pt")
+            save_checkpoint(path, checkpoint_payload())
+            saved_step = step
+            if args.keep_checkpoints:
+                shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
+
+    model.train()
+    start_time, start_step = time.time(), step
+    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True)
+    while step < args.total_steps:
+        batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
+        obs = obs_all[batch[:, :args.obs_steps]]  # (B, To, Do)
+        actions = action_all[batch]  # (B, H, Da)
+        loss = diffusion.loss(model, actions, obs, generator)
+        if not torch.isfinite(loss):
+            bar.close()
+            fail(f"the loss became {loss.item()} at step {step + 1}; lower --learning-rate or check the data "
+                 f"({kept_checkpoint()})")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        lr_scheduler.step()
+        step += 1
+        decay = min(args.ema_max_decay, 1 - step ** -args.ema_power)  # 0 at the first step: a plain copy
+        with torch.no_grad():
+            for p_ema, p in zip(ema.parameters(), model.parameters()):
+                p_ema.lerp_(p, 1 - decay)
+            for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. BatchNorm statistics: copied, not averaged
+                b_ema.copy_(b)
+        bar.update(1)
+        if step % args.log_every == 0 or step == args.total_steps:
+            sps = (step - start_step) / (time.time() - start_time)
+            writer.add_scalar("losses/loss", loss.item(), step)
+            writer.add_scalar("charts/learning_rate", lr_scheduler.get_last_lr()[0], step)
+            writer.add_scalar("charts/SPS", sps, step)
+            bar.set_postfix(loss=f"{loss.item():.4f}", sps=f"{sps:.1f}")
+        if step % args.eval_every == 0 or step == args.total_steps:
+            try:
+                run_evaluation()
+            except UserError as exc:
+                bar.close()
+                fail(f"{exc} at step {step}; lower --learning-rate ({kept_checkpoint()})")
+    bar.close()
+    summary = summarize(history)
+    write_json(eval_path, {"evaluations": history, "summary": summary})
+    writer.close()
+    print(f"summary: LAST score={summary['last_score']:.3f} success_rate={summary['last_success_rate']:.3f} | "
+          f"MAX score={summary['max_score']:.3f} success_rate={summary['max_success_rate']:.3f} "
+          f"(step {summary['last_step']}, {len(history[-10:])} evaluations) -> {eval_path}")
