@@ -327,7 +327,7 @@ def load_dataset(args) -> dict:
 
 
 def select_episodes(episode_ends: np.ndarray, max_episodes: Optional[int], seed: int) -> np.ndarray:
-    """Indices of the training episodes: all of them, or a seeded random subset (Diffusion Policy's max_train_episodes)."""
+    """The training episodes: all of them, or a seeded random subset (Diffusion Policy's max_train_episodes)."""
     n = len(episode_ends)
     if max_episodes is None or max_episodes >= n:
         return np.arange(n)
@@ -792,7 +792,8 @@ if __name__ == "__main__":
                 "rng": {"generator": generator.get_state(), "torch": torch.get_rng_state(),
                         "numpy": np.random.get_state(), "python": random.getstate()},
                 "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
-                "args": {**asdict(args), "run_name": run_name}, "num_parameters": n_params}
+                "args": {**asdict(args), "run_name": run_name}, "num_parameters": n_params,
+                "train_seconds": train_seconds}
 
     saved_step = ckpt["step"] if ckpt is not None else None
 
@@ -801,11 +802,16 @@ if __name__ == "__main__":
             return "no checkpoint was saved" + ("" if args.save_model else "; --save-model keeps one")
         return f"the last good checkpoint, step {saved_step}, is kept in {run_dir}/checkpoint.pt"
 
+    # Training time excludes evaluations; it accumulates across resumes.
+    train_seconds = ckpt.get("train_seconds", 0.0) if ckpt is not None else 0.0
+
     def run_evaluation():
-        global saved_step
+        global saved_step, train_seconds, segment_start, segment_step
+        train_seconds += time.time() - segment_start
+        eval_start = time.time()
         result = evaluate(ema, normalizer, diffusion, args, device, video_dir and os.path.join(video_dir, str(step)),
                           desc=f"eval @ {step}")
-        result["step"] = step
+        result.update(step=step, train_seconds=round(train_seconds, 1), eval_seconds=round(time.time() - eval_start, 1))
         history.append(result)
         write_json(eval_path, {"evaluations": history, "summary": summarize(history)})
         writer.add_scalar("eval/score", result["score"], step)
@@ -821,9 +827,10 @@ if __name__ == "__main__":
             saved_step = step
             if args.keep_checkpoints:
                 shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
+        segment_start, segment_step = time.time(), step
 
     model.train()
-    start_time, start_step = time.time(), step
+    segment_start, segment_step = time.time(), step  # steps/s is measured between evaluations
     bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True)
     while step < args.total_steps:
         batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
@@ -847,7 +854,7 @@ if __name__ == "__main__":
                 b_ema.copy_(b)
         bar.update(1)
         if step % args.log_every == 0 or step == args.total_steps:
-            sps = (step - start_step) / (time.time() - start_time)
+            sps = (step - segment_step) / (time.time() - segment_start)
             writer.add_scalar("losses/loss", loss.item(), step)
             writer.add_scalar("charts/learning_rate", lr_scheduler.get_last_lr()[0], step)
             writer.add_scalar("charts/SPS", sps, step)

@@ -12,7 +12,8 @@ REPO = Path(__file__).resolve().parents[1]
 REAL_PUSHT = next((p for p in (REPO / "data" / "pusht" / "pusht_cchi_v7_replay.zarr",
                                REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr") if p.exists()),
                   None)
-needs_real_pusht = pytest.mark.skipif(REAL_PUSHT is None, reason="needs the real Push-T dataset in data/ or ../shared/data")
+needs_real_pusht = pytest.mark.skipif(REAL_PUSHT is None,
+                                      reason="needs the real Push-T dataset in data/ or ../shared/data")
 
 SCRIPTS = ("dit1dlnet_pusht", "diffusion_policy_unet", "diffusion_bc")
 

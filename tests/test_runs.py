@@ -46,6 +46,7 @@ def test_smoke_train_eval_and_same_seed_same_losses(script, pusht_zarr, tmp_path
         assert len(evaluation["scores"]) == 2 and all(0.0 <= s <= 1.0 for s in evaluation["scores"])
         assert evaluation["score"] == pytest.approx(sum(evaluation["scores"]) / 2)
         assert evaluation["success_rate"] == sum(evaluation["successes"]) / 2
+        assert evaluation["train_seconds"] > 0 and evaluation["eval_seconds"] > 0
     summary = report["summary"]
     assert summary["last_step"] == 4
     assert summary["last_score"] == report["evaluations"][-1]["score"]
@@ -96,7 +97,8 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(script, pusht_zarr,
     elsewhere = tmp_path / "no_data"
     elsewhere.mkdir()
     proc = run_script(script, ["--eval-only", "--checkpoint", run_dir / "checkpoint.pt", "--dataset-path",
-                               "/nonexistent.zarr", "--eval-episodes", "2", "--num-envs", "2", "--max-episode-steps", "16",
+                               "/nonexistent.zarr", "--eval-episodes", "2", "--num-envs", "2",
+                               "--max-episode-steps", "16",
                                "--num-threads", "1"],
                       cwd=elsewhere, tiny=False)
     assert proc.returncode == 0, proc.stderr
@@ -201,7 +203,8 @@ def test_incompatible_flags(script, pusht_zarr, tmp_path, flags, fragments):
 OTHER_ARCHITECTURE = {
     "dit1dlnet_pusht": [(["--d-model", "64"], "--d-model 32 (you passed 64)"),
                         (["--residual", "single"], "--residual triple (you passed single)")],
-    "diffusion_policy_unet": [(["--down-dims", "32", "64", "128"], "--down-dims (16, 32, 64) (you passed (32, 64, 128))")],
+    "diffusion_policy_unet": [(["--down-dims", "32", "64", "128"],
+                               "--down-dims (16, 32, 64) (you passed (32, 64, 128))")],
     "diffusion_bc": [(["--hidden-dim", "64"], "--hidden-dim 32 (you passed 64)"),
                      (["--network", "transformer"], "--network mlp-sieve (you passed transformer)")],
 }
