@@ -112,7 +112,7 @@ class Args:
     lr_warmup_steps: int = 500
     """linear warm-up steps before the cosine decay (Diffusion Policy)"""
     ema_power: float = 0.75
-    """EMA warm-up power: decay = 1 - (1 + step)^-power (Diffusion Policy's EMAModel)"""
+    """EMA warm-up power: decay = min(max_decay, 1 - step^-power) after step updates (Diffusion Policy's EMAModel)"""
     ema_max_decay: float = 0.9999
     """EMA decay cap (Diffusion Policy's EMAModel)"""
     eval_every: int = 100_000
@@ -794,15 +794,16 @@ if __name__ == "__main__":
     if args.eval_only:
         normalizer = {k: Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
         ema.load_state_dict(ckpt["ema"])
+        eval_start = time.time()
         result = evaluate(ema, normalizer, diffusion, args, device, video_dir)
-        result["step"] = ckpt["step"]
-        result["checkpoint"] = args.checkpoint
+        result.update(step=ckpt["step"], checkpoint=args.checkpoint, eval_seconds=round(time.time() - eval_start, 1))
         write_json(eval_path, {"evaluations": [result], "summary": summarize([result])})
         writer.add_scalar("eval/score", result["score"], ckpt["step"])
         writer.add_scalar("eval/success_rate", result["success_rate"], ckpt["step"])
         writer.close()
         print(f"eval-only step={ckpt['step']} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
-              f"({args.eval_episodes} episodes, seeds {args.eval_seed}..) -> {eval_path}")
+              f"({args.eval_episodes} episodes from seed {args.eval_seed}, {result['eval_seconds']:.1f} s, "
+              f"{result['inference_ms_batch1']:.1f} ms per chunk at batch 1) -> {eval_path}")
         raise SystemExit(0)
 
     # Data: the whole low-dim dataset lives on the device; batches are gathered by index.

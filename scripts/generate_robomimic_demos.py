@@ -1,0 +1,582 @@
+"""Scripted-expert demonstrations for robosuite 1.5 tasks, written in the robomimic v1.5 low-dim HDF5 format.
+
+Usage (run from anywhere; paths are relative to the repository root, the folder above scripts/):
+
+    python scripts/generate_robomimic_demos.py --task lift --num-demos 200              # proficient (ph)
+    python scripts/generate_robomimic_demos.py --task can --num-demos 300 --quality mh  # mixed operators
+    python scripts/generate_robomimic_demos.py --validate data/robomimic/lift/ph/low_dim_v15.hdf5
+
+What it does
+  * Builds the robosuite env with a Panda and the BASIC composite controller switched to ABSOLUTE world-frame
+    pose input: an action is [x, y, z, axis-angle (3), gripper] with gripper -1 open / +1 closed.
+  * A waypoint expert reads the true object poses from the simulator (approach above the object, descend, close,
+    lift, carry to the target, release, retreat), interpolates between waypoints (linear in position, slerp in
+    orientation) and keeps the gripper pointing down, with the yaw matched to the object (cube face, nut handle).
+  * Only episodes that end in `env._check_success()` are kept; the expert success rate (kept / attempted) and the
+    wall time are printed and stored as attrs on `data`.
+  * `--quality mh` replays the same expert through three operator classes (better / okay / worse) that are slower,
+    noisier (temporally correlated action noise) and hesitant (pauses, an occasional release-and-regrasp), and
+    records the class in mask/better, mask/okay, mask/worse. Classes are assigned round-robin over kept demos.
+  * `--validate PATH` checks the file structure, resets the env from each demo's model_file + states[0], replays
+    actions_abs and reports replay success and the max |replayed - recorded| state deviation.
+
+Stored actions
+  * `actions_abs` (T, 7): the absolute world-frame commands that were executed.
+  * `actions` (T, 7): the same command as a robosuite OSC_POSE *delta* action, i.e. what the default controller
+    (input_type "delta", input_ref_frame "base", goal relative to the achieved pose) needs to reach that target:
+    pos = R_base^T (p_target - p_eef) / 0.05 and rot = R_base^T axis-angle(R_target R_eef^T) / 0.5, clipped to
+    [-1, 1] (0.05 m and 0.5 rad are the default output_max). p_eef, R_eef is the grip site pose at that step.
+    Where no clipping happened, replaying `actions` with the delta controller gives the same goals.
+  * env_args stores the kwargs passed to robosuite.make, so its controller is the ABSOLUTE one (matches
+    actions_abs). To roll out a policy trained on `actions`, set input_type "delta" and input_ref_frame "base".
+
+Expert status (measured; see docs/robomimic_data.md for the numbers and commands)
+  * lift, can, square: working experts.
+  * tool_hang, transport: see EXPERT_NOTES below and the docs table; they are not claimed to work unless the
+    measured rate says so.
+
+Reproducibility: `--seed` seeds numpy (robot joint init noise), the env's own rng (object placement, passed to
+robosuite.make as `seed`) and the operator noise, so the same command gives the same file.
+"""
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, Iterator, List, Literal, Optional
+
+import h5py
+import numpy as np
+import tyro
+from scipy.spatial.transform import Rotation, Slerp
+
+REPO = Path(__file__).resolve().parents[1]
+
+OPEN, CLOSED = -1.0, 1.0
+# Grip-site orientation with the fingers pointing straight down and yaw 0 (closing along world y), as at reset.
+DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+# robosuite OSC_POSE default output_max: a delta action of 1 means 5 cm / 0.5 rad.
+DELTA_POS_SCALE, DELTA_ROT_SCALE = 0.05, 0.5
+SUCCESS_HOLD = 5  # an episode ends once the task has been solved this many consecutive steps
+
+
+@dataclass
+class Args:
+    task: Literal["lift", "can", "square", "tool_hang", "transport"] = "lift"
+    """which robomimic task to generate (robosuite Lift, PickPlaceCan, NutAssemblySquare, ToolHang, TwoArmTransport)"""
+    num_demos: int = 200
+    """number of successful demonstrations to keep"""
+    quality: Literal["ph", "mh"] = "ph"
+    """ph: one proficient scripted operator; mh: mixed better/okay/worse operators recorded in the masks"""
+    seed: int = 0
+    """seed for numpy, the env's object placement and the operator noise"""
+    out: Optional[str] = None
+    """output file; default data/robomimic/<task>/<quality>/low_dim_v15.hdf5 under the repository root"""
+    max_attempts: int = 0
+    """give up after this many episodes (0: 3 * num_demos + 10)"""
+    validate: Optional[str] = None
+    """instead of generating, check this dataset and replay its actions_abs (other flags are ignored)"""
+
+
+class DatasetError(Exception):
+    """A malformed dataset: reported as one 'error:' line and a non-zero exit."""
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Rotations. robosuite quaternions in sim.data are (w, x, y, z); scipy uses (x, y, z, w).
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    return Rotation.from_euler("z", yaw).as_matrix()
+
+
+def down(yaw: float) -> np.ndarray:
+    """Gripper pointing down, rotated by `yaw` about world z."""
+    return rot_z(yaw) @ DOWN
+
+
+def body_yaw(env, body_id: int) -> float:
+    """Yaw of a body's x axis in the world xy plane."""
+    xmat = env.sim.data.body_xmat[body_id].reshape(3, 3)
+    return float(np.arctan2(xmat[1, 0], xmat[0, 0]))
+
+
+def nearest_yaw(yaw: float, period: float, ref: float = 0.0) -> float:
+    """The yaw + k * period closest to `ref` (symmetric grasps: pick the one needing the least wrist turn)."""
+    return yaw + period * np.round((ref - yaw) / period)
+
+
+def wrap(angle: float) -> float:
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Operators: ph uses PROFICIENT; mh cycles through the three classes robomimic names better / okay / worse.
+
+
+@dataclass
+class Operator:
+    name: str
+    speed: float  # multiplies the number of interpolation steps per waypoint (bigger = slower)
+    speed_jitter: float  # per-demo uniform +- jitter on speed
+    noise_pos: float  # std (m) of the correlated position noise added to each action
+    noise_rot: float  # std (rad) of the correlated orientation noise
+    pause_prob: float  # chance of a pause after each waypoint
+    regrasp_prob: float  # chance of opening, backing off and grasping again after a grasp
+
+
+PROFICIENT = Operator("proficient", 1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+OPERATORS = {
+    "better": Operator("better", 1.2, 0.1, 0.002, 0.01, 0.05, 0.0),
+    "okay": Operator("okay", 1.6, 0.2, 0.004, 0.02, 0.25, 0.15),
+    "worse": Operator("worse", 2.0, 0.3, 0.006, 0.03, 0.4, 0.35),
+}
+
+
+class Arm:
+    """Commanded pose of one arm plus helpers that yield interpolated absolute actions toward waypoints.
+
+    The experts below are generators: each `yield from arm.move(...)` produces one 7-dim action per env step, and
+    because generators run lazily, object poses read between moves are the poses at that moment of the episode.
+    """
+
+    def __init__(self, env, robot: int, op: Operator, rng: np.random.Generator, speed: float):
+        self.env, self.op, self.rng, self.speed = env, op, rng, speed
+        self.site = env.robots[robot].eef_site_id["right"]
+        self.pos = env.sim.data.site_xpos[self.site].copy()
+        self.rot = env.sim.data.site_xmat[self.site].reshape(3, 3).copy()
+        self.grip = OPEN
+
+    def eef(self):
+        """Achieved grip-site pose (position (3,), rotation (3, 3))."""
+        return (self.env.sim.data.site_xpos[self.site].copy(),
+                self.env.sim.data.site_xmat[self.site].reshape(3, 3).copy())
+
+    def action(self) -> np.ndarray:
+        return np.concatenate([self.pos, Rotation.from_matrix(self.rot).as_rotvec(), [self.grip]])  # (7,)
+
+    def move(self, pos, rot=None, grip=None, steps: int = 20, pause: bool = True) -> Iterator[np.ndarray]:
+        rot = self.rot if rot is None else rot
+        n = max(1, int(round(steps * self.speed)))
+        slerp = Slerp([0, 1], Rotation.from_matrix([self.rot, rot]))
+        start = self.pos.copy()
+        self.grip = self.grip if grip is None else grip
+        for i in range(1, n + 1):
+            s = i / n
+            s = 3 * s ** 2 - 2 * s ** 3  # ease in/out: smooth starts and stops, like a person would move
+            self.pos = start + s * (np.asarray(pos) - start)
+            self.rot = slerp([s]).as_matrix()[0]
+            yield self.action()
+        if pause and self.rng.random() < self.op.pause_prob:  # hesitation
+            yield from self.hold(int(self.rng.integers(5, 20)))
+
+    def hold(self, steps: int, grip=None) -> Iterator[np.ndarray]:
+        self.grip = self.grip if grip is None else grip
+        for _ in range(steps):
+            yield self.action()
+
+    def settle(self, tol: float = 0.004, max_steps: int = 30) -> Iterator[np.ndarray]:
+        """Hold the command until the hand is within `tol` metres of it (the arm lags behind moving targets)."""
+        for _ in range(max_steps):
+            if np.linalg.norm(self.eef()[0] - self.pos) < tol:
+                break
+            yield self.action()
+
+    def grasp(self, steps: int = 10) -> Iterator[np.ndarray]:
+        """Close the gripper; a hesitant operator sometimes lets go, backs off 3 cm and grasps again."""
+        yield from self.hold(steps, CLOSED)
+        if self.rng.random() < self.op.regrasp_prob:
+            yield from self.hold(steps, OPEN)
+            grasp_pos = self.pos.copy()
+            yield from self.move(grasp_pos + [0, 0, 0.03], steps=8, pause=False)
+            yield from self.hold(int(self.rng.integers(3, 10)))
+            yield from self.move(grasp_pos, steps=8, pause=False)
+            yield from self.hold(steps, CLOSED)
+
+    def release(self, steps: int = 10) -> Iterator[np.ndarray]:
+        yield from self.hold(steps, OPEN)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Experts, one generator per task. Heights are world z in metres; the table top is at z = 0.8 (Lift, Square) and
+# the bins' floor at 0.8 (Can).
+
+
+def expert_lift(env, arms: List[Arm]) -> Iterator[np.ndarray]:
+    arm = arms[0]
+    cube = env.sim.data.body_xpos[env.cube_body_id].copy()
+    # Cube is 4-fold symmetric about z: close the fingers across a pair of faces.
+    rot = down(nearest_yaw(body_yaw(env, env.cube_body_id), np.pi / 2))
+    yield from arm.move(cube + [0, 0, 0.10], rot, OPEN, steps=30)
+    cube = env.sim.data.body_xpos[env.cube_body_id].copy()
+    yield from arm.move(cube + [0, 0, -0.005], steps=20)
+    yield from arm.grasp()
+    yield from arm.move(cube + [0, 0, 0.20], steps=30)
+    yield from arm.hold(10)
+
+
+def expert_can(env, arms: List[Arm]) -> Iterator[np.ndarray]:
+    arm = arms[0]
+    can_id = env.obj_body_id[env.obj_to_use]
+    target = env.target_bin_placements[env.object_id]
+    rot = down(0.0)  # a cylinder: any yaw grasps it
+    can = env.sim.data.body_xpos[can_id].copy()
+    yield from arm.move(can + [0, 0, 0.10], rot, OPEN, steps=30)
+    can = env.sim.data.body_xpos[can_id].copy()
+    yield from arm.move(can + [0, 0, 0.0], steps=20)
+    yield from arm.grasp()
+    yield from arm.move(arm.pos + [0, 0, 0.15], steps=20)
+    # Carry high enough to clear the bin walls, then lower the can into the target compartment.
+    yield from arm.move([target[0], target[1], arm.pos[2]], steps=40)
+    hand_to_can = env.sim.data.body_xpos[can_id][2] - arm.eef()[0][2]
+    yield from arm.move([target[0], target[1], target[2] + 0.1 - hand_to_can], steps=20)
+    yield from arm.release()
+    yield from arm.move(arm.pos + [0, 0, 0.15], steps=20)
+    yield from arm.hold(10)
+
+
+def expert_square(env, arms: List[Arm]) -> Iterator[np.ndarray]:
+    arm = arms[0]
+    nut = env.nuts[env.nut_id]
+    nut_id = env.obj_body_id[nut.name]
+    handle_site = env.sim.model.site_name2id(nut.important_sites["handle"])
+    peg = env.sim.data.body_xpos[env.peg1_body_id].copy()  # the square nut goes on peg1
+    # The handle sticks out along the nut's x axis; fingers close across it (grip yaw = nut yaw, mod pi).
+    yaw = nearest_yaw(body_yaw(env, nut_id), np.pi)
+    rot = down(yaw)
+    handle = env.sim.data.site_xpos[handle_site].copy()
+    yield from arm.move(handle + [0, 0, 0.10], rot, OPEN, steps=30)
+    handle = env.sim.data.site_xpos[handle_site].copy()
+    yield from arm.move(handle + [0, 0, -0.005], steps=20)
+    yield from arm.grasp()
+    yield from arm.move(arm.pos + [0, 0, 0.20], steps=25)
+    # In-hand pose of the nut: turn the wrist so the nut's square hole lines up with the square peg (any multiple
+    # of 90 degrees), and move the hand so that the nut's centre (not the hand) ends up above the peg.
+    nut_yaw = body_yaw(env, nut_id)
+    turn = wrap(np.pi / 2 * np.round(nut_yaw / (np.pi / 2)) - nut_yaw)
+    offset = rot_z(turn) @ (env.sim.data.body_xpos[nut_id] - arm.eef()[0])
+    above = np.array([peg[0] - offset[0], peg[1] - offset[1], arm.pos[2]])
+    yield from arm.move(above, rot_z(turn) @ arm.rot, steps=50)
+    # Closed-loop correction: the carried nut lags and may have slipped in the hand; re-centre it over the peg.
+    for _ in range(3):
+        yield from arm.settle()
+        error = peg[:2] - env.sim.data.body_xpos[nut_id][:2]
+        if np.abs(error).max() < 0.003:
+            break
+        yield from arm.move(arm.pos + [error[0], error[1], 0], steps=10, pause=False)
+    offset = env.sim.data.body_xpos[nut_id] - arm.eef()[0]
+    # Peg top is at z = 0.95; drop the nut's centre to just above the table.
+    yield from arm.move([arm.pos[0], arm.pos[1], 0.84 - offset[2]], steps=30)
+    yield from arm.release()
+    yield from arm.move(arm.pos + [0, 0, 0.15], steps=20)
+    yield from arm.hold(10)
+
+
+EXPERT_NOTES = {}  # filled in for experts that are attempts rather than working experts
+
+
+@dataclass
+class Task:
+    env_name: str
+    expert: Callable
+    max_steps: int  # episode cap (at 20 Hz)
+    robots: object = "Panda"
+    extra_kwargs: Dict = field(default_factory=dict)
+
+
+TASKS: Dict[str, Task] = {
+    "lift": Task("Lift", expert_lift, 400),
+    "can": Task("PickPlaceCan", expert_can, 600),
+    "square": Task("NutAssemblySquare", expert_square, 700),
+}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Environment
+
+
+def absolute_controller(robot: str = "Panda") -> dict:
+    from robosuite.controllers import load_composite_controller_config
+
+    cfg = load_composite_controller_config(controller="BASIC", robot=robot)
+    for part in ("right", "left"):
+        if part in cfg["body_parts"]:
+            cfg["body_parts"][part]["input_type"] = "absolute"
+            # The default "base" frame would misplace world-frame targets.
+            cfg["body_parts"][part]["input_ref_frame"] = "world"
+    return cfg
+
+
+def env_kwargs_for(task: Task) -> dict:
+    return dict(robots=task.robots, controller_configs=absolute_controller(), has_renderer=False,
+                has_offscreen_renderer=False, use_camera_obs=False, use_object_obs=True, reward_shaping=False,
+                control_freq=20, ignore_done=True, **task.extra_kwargs)
+
+
+def make_env(env_name: str, env_kwargs: dict, seed: Optional[int] = None):
+    import robosuite
+
+    return robosuite.make(env_name, **env_kwargs, **({} if seed is None else {"seed": seed}))
+
+
+def obs_keys(env) -> List[str]:
+    keys = ["object"]
+    for i in range(len(env.robots)):
+        keys += [f"robot{i}_eef_pos", f"robot{i}_eef_quat", f"robot{i}_gripper_qpos", f"robot{i}_joint_pos",
+                 f"robot{i}_joint_vel", f"robot{i}_gripper_qvel"]
+    return keys
+
+
+REQUIRED_OBS = ("object", "eef_pos", "eef_quat", "gripper_qpos")
+
+
+def low_dim(obs: dict, keys: List[str]) -> Dict[str, np.ndarray]:
+    return {k: np.array(obs["object-state" if k == "object" else k], dtype=np.float64) for k in keys}
+
+
+def delta_action(env, robot: int, a: np.ndarray) -> np.ndarray:
+    """Absolute world-frame command -> OSC_POSE delta action in the robot's base frame (see module docstring)."""
+    site = env.robots[robot].eef_site_id["right"]
+    p = env.sim.data.site_xpos[site]
+    r = env.sim.data.site_xmat[site].reshape(3, 3)
+    base = env.sim.data.body_xmat[env.sim.model.body_name2id(env.robots[robot].robot_model.root_body)]
+    base = base.reshape(3, 3)
+    dpos = base.T @ (a[:3] - p) / DELTA_POS_SCALE
+    drot = base.T @ (Rotation.from_rotvec(a[3:6]).as_matrix() @ r.T)
+    drot = Rotation.from_matrix(drot).as_rotvec() / DELTA_ROT_SCALE
+    return np.concatenate([np.clip(dpos, -1, 1), np.clip(drot, -1, 1), a[6:7]])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# One episode
+
+
+def rollout(env, task: Task, op: Operator, rng: np.random.Generator) -> Optional[dict]:
+    """Run the expert once; return the recorded episode if it ends in success, else None."""
+    obs = env.reset()
+    keys = obs_keys(env)
+    speed = op.speed * (1 + rng.uniform(-op.speed_jitter, op.speed_jitter))
+    arms = [Arm(env, i, op, rng, speed) for i in range(len(env.robots))]
+    plan = task.expert(env, arms)
+    ep = dict(states=[], actions_abs=[], actions=[], rewards=[], dones=[], obs=[], next_obs=[])
+    noise = np.zeros((len(arms), 6))
+    sigma = np.array([op.noise_pos] * 3 + [op.noise_rot] * 3)  # stationary std of the AR(1) noise below
+    solved = 0
+    for _ in range(task.max_steps):
+        a = next(plan, None)
+        if a is None:
+            break
+        # Correlated (AR(1)) noise drifts like a hand would instead of jittering every step.
+        noise = 0.8 * noise + 0.6 * rng.normal(size=noise.shape) * sigma
+        a = np.array(a, dtype=np.float64).reshape(len(arms), 7)
+        for i in range(len(arms)):
+            a[i, :3] += noise[i, :3]
+            a[i, 3:6] = (Rotation.from_rotvec(noise[i, 3:]) * Rotation.from_rotvec(a[i, 3:6])).as_rotvec()
+        ep["states"].append(env.sim.get_state().flatten())
+        ep["obs"].append(low_dim(obs, keys))
+        ep["actions_abs"].append(a.reshape(-1))
+        ep["actions"].append(np.concatenate([delta_action(env, i, a[i]) for i in range(len(arms))]))
+        obs, reward, _, _ = env.step(a.reshape(-1))
+        ep["next_obs"].append(low_dim(obs, keys))
+        ep["rewards"].append(reward)
+        solved = solved + 1 if env._check_success() else 0
+        ep["dones"].append(int(solved >= SUCCESS_HOLD))
+        if solved >= SUCCESS_HOLD:
+            break
+    if solved == 0:  # only episodes that end solved are kept
+        return None
+    ep["dones"][-1] = 1
+    ep["model_file"] = env.sim.model.get_xml()
+    return ep
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Writing
+
+
+def split_masks(names: List[str], rng: np.random.Generator) -> Dict[str, List[str]]:
+    """90/10 train/valid split (at least one valid demo when there are two or more)."""
+    n_valid = max(1, int(round(0.1 * len(names)))) if len(names) >= 2 else 0
+    perm = rng.permutation(len(names))
+    valid = sorted((names[i] for i in perm[:n_valid]), key=lambda s: int(s.split("_")[1]))
+    return {"train": [n for n in names if n not in valid], "valid": valid}
+
+
+def write_demo(group: h5py.Group, ep: dict):
+    T = len(ep["actions"])
+    group.attrs["num_samples"] = T
+    group.attrs["model_file"] = ep["model_file"]
+    group.create_dataset("states", data=np.array(ep["states"]))  # (T, S)
+    group.create_dataset("actions", data=np.array(ep["actions"]))  # (T, 7 per arm) delta OSC
+    group.create_dataset("actions_abs", data=np.array(ep["actions_abs"]))  # (T, 7 per arm) absolute world
+    group.create_dataset("rewards", data=np.array(ep["rewards"], dtype=np.float64))  # (T,)
+    group.create_dataset("dones", data=np.array(ep["dones"], dtype=np.int64))  # (T,)
+    for which in ("obs", "next_obs"):
+        for k in ep[which][0]:
+            group.create_dataset(f"{which}/{k}", data=np.stack([o[k] for o in ep[which]]))  # (T, D)
+
+
+def generate(args: Args):
+    task = TASKS[args.task]
+    out = Path(args.out) if args.out else REPO / "data" / "robomimic" / args.task / args.quality / "low_dim_v15.hdf5"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    max_attempts = args.max_attempts or 3 * args.num_demos + 10
+    np.random.seed(args.seed)  # robosuite draws the robot's initial joint noise from the global numpy rng
+    rng = np.random.default_rng(args.seed + 1)  # operator noise, pauses, regrasps, the train/valid split
+    kwargs = env_kwargs_for(task)
+    env = make_env(task.env_name, kwargs, seed=args.seed)
+    classes = list(OPERATORS) if args.quality == "mh" else [None]
+
+    from tqdm import tqdm
+
+    start = time.time()
+    tmp = out.with_suffix(".hdf5.tmp")  # renamed on completion, so a crash never leaves a half file at `out`
+    names, op_of, total, attempts = [], {}, 0, 0
+    with h5py.File(tmp, "w") as f, tqdm(total=args.num_demos, desc=f"{args.task}-{args.quality}") as bar:
+        data = f.create_group("data")
+        while len(names) < args.num_demos and attempts < max_attempts:
+            cls = classes[len(names) % len(classes)]  # round-robin keeps the classes balanced among kept demos
+            attempts += 1
+            ep = rollout(env, task, OPERATORS[cls] if cls else PROFICIENT, rng)
+            if ep is None:
+                continue
+            name = f"demo_{len(names)}"
+            write_demo(data.create_group(name), ep)
+            names.append(name)
+            op_of[name] = cls
+            total += len(ep["actions"])
+            bar.update(1)
+            bar.set_postfix(success=f"{len(names) / attempts:.2f}")
+        elapsed = time.time() - start
+        env_args = {"env_name": task.env_name, "type": 1, "env_version": "1.5.2", "env_kwargs": kwargs}
+        data.attrs["env_args"] = json.dumps(env_args)
+        data.attrs["total"] = total
+        data.attrs["attempts"] = attempts
+        data.attrs["expert_success_rate"] = len(names) / max(attempts, 1)
+        data.attrs["generation_seconds"] = elapsed
+        data.attrs["seed"] = args.seed
+        data.attrs["quality"] = args.quality
+        masks = split_masks(names, rng)
+        if args.quality == "mh":
+            for cls in OPERATORS:
+                members = [n for n in names if op_of[n] == cls]
+                masks[cls] = members
+                masks[f"{cls}_train"] = [n for n in members if n in masks["train"]]
+                masks[f"{cls}_valid"] = [n for n in members if n in masks["valid"]]
+        for k, v in masks.items():
+            f.create_dataset(f"mask/{k}", data=np.array(v, dtype="S"))
+    os.replace(tmp, out)
+    print(f"kept {len(names)} / {attempts} attempts: expert success rate {len(names) / max(attempts, 1):.3f}, "
+          f"{total} samples, {elapsed:.1f} s -> {out}")
+    if len(names) < args.num_demos:
+        print(f"error: only {len(names)} of {args.num_demos} demos succeeded within {attempts} attempts",
+              file=sys.stderr)
+        sys.exit(1)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Validation
+
+
+def require(node, key: str, where: str):
+    if key not in node:
+        raise DatasetError(f"missing key '{where}/{key}'" if where else f"missing key '{key}'")
+    return node[key]
+
+
+def require_attr(node, key: str, where: str):
+    if key not in node.attrs:
+        raise DatasetError(f"missing attribute '{key}' on '{where}'")
+    return node.attrs[key]
+
+
+def check_structure(f: h5py.File) -> tuple:
+    """Raise DatasetError on the first missing key or inconsistent shape; return (env_args, demo names)."""
+    data = require(f, "data", "")
+    try:
+        env_args = json.loads(require_attr(data, "env_args", "data"))
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"attribute 'env_args' on 'data' is not JSON ({e})")
+    for k in ("env_name", "type", "env_kwargs"):
+        if k not in env_args:
+            raise DatasetError(f"missing key '{k}' in data.attrs['env_args']")
+    require_attr(data, "total", "data")
+    demos = sorted((k for k in data if k.startswith("demo_")), key=lambda s: int(s.split("_")[1]))
+    if not demos:
+        raise DatasetError("no 'data/demo_<i>' groups")
+    n_robots = len(env_args["env_kwargs"]["robots"]) if isinstance(env_args["env_kwargs"]["robots"], list) else 1
+    for name in demos:
+        g, where = data[name], f"data/{name}"
+        T = int(require_attr(g, "num_samples", where))
+        require_attr(g, "model_file", where)
+        for key, width in (("states", None), ("actions", 7 * n_robots), ("actions_abs", 7 * n_robots),
+                           ("rewards", 0), ("dones", 0)):
+            ds = require(g, key, where)
+            if ds.shape[0] != T or (width == 0 and ds.ndim != 1) or (width and ds.shape[1:] != (width,)):
+                raise DatasetError(f"'{where}/{key}' has shape {ds.shape}, expected {T} rows"
+                                   + (f" of {width}" if width else ""))
+        for which in ("obs", "next_obs"):
+            grp = require(g, which, where)
+            keys = ["object"] + [f"robot{i}_{k}" for i in range(n_robots) for k in REQUIRED_OBS[1:]]
+            for key in keys:
+                if require(grp, key, f"{where}/{which}").shape[0] != T:
+                    raise DatasetError(f"'{where}/{which}/{key}' does not have {T} rows")
+    mask = require(f, "mask", "")
+    for key in ("train", "valid"):
+        require(mask, key, "mask")
+    return env_args, demos
+
+
+def validate(path: str):
+    if not Path(path).is_file():
+        raise DatasetError(f"no such file: {path}")
+    with h5py.File(path, "r") as f:
+        env_args, demos = check_structure(f)
+        env = make_env(env_args["env_name"], env_args["env_kwargs"])
+        ok, worst, worst_qpos = 0, 0.0, 0.0
+        for name in demos:
+            g = f["data"][name]
+            states, actions = g["states"][()], g["actions_abs"][()]
+            env.reset()
+            env.reset_from_xml_string(g.attrs["model_file"])
+            env.sim.reset()
+            env.sim.set_state_from_flattened(states[0])
+            env.sim.forward()
+            # OSC's nullspace target is the joint configuration at reset, which is not part of the sim state.
+            for robot in env.robots:
+                for arm in robot.arms:
+                    ctrl = robot.part_controllers[arm]
+                    ctrl.update_initial_joints(env.sim.data.qpos[ctrl.qpos_index])
+            # Deviation of the full flattened state (time, qpos, qvel) and of qpos alone: velocities jump at
+            # contacts, where MuJoCo's solver warm start (not part of the state) makes tiny differences grow.
+            dev = dev_qpos = 0.0
+            nq = env.sim.model.nq
+            for t, a in enumerate(actions):
+                env.step(a)
+                if t + 1 < len(states):
+                    diff = np.abs(env.sim.get_state().flatten() - states[t + 1])
+                    dev, dev_qpos = max(dev, float(diff.max())), max(dev_qpos, float(diff[1:1 + nq].max()))
+            success = bool(env._check_success())
+            ok += success
+            worst, worst_qpos = max(worst, dev), max(worst_qpos, dev_qpos)
+            print(f"{name}: {len(actions)} steps, replay success {success}, "
+                  f"max state deviation {dev:.2e} (qpos {dev_qpos:.2e})")
+    print(f"replay success rate {ok / len(demos):.3f} ({ok}/{len(demos)}), "
+          f"max state deviation {worst:.2e} (qpos {worst_qpos:.2e})")
+
+
+def main():
+    args = tyro.cli(Args)
+    try:
+        if args.validate:
+            validate(args.validate)
+        else:
+            generate(args)
+    except (DatasetError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,108 @@
+"""scripts/generate_robomimic_demos.py end to end: two scripted Lift demos into a temporary file, the robomimic
+HDF5 structure, replay through --validate, reproducibility, and a clean error for a file with a missing key."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+h5py = pytest.importorskip("h5py")
+pytest.importorskip("robosuite")
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPT = REPO / "scripts" / "generate_robomimic_demos.py"
+LOW_DIM_KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+
+
+def run(*args, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.run([sys.executable, str(SCRIPT), *map(str, args)], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def generate(path: Path, seed: int = 0) -> subprocess.CompletedProcess:
+    proc = run("--task", "lift", "--num-demos", "2", "--seed", seed, "--out", path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc
+
+
+@pytest.fixture(scope="module")
+def lift_file(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("tmp") / "x.hdf5"
+    proc = generate(path)
+    assert "expert success rate" in proc.stdout, proc.stdout
+    return path
+
+
+def test_structure(lift_file):
+    with h5py.File(lift_file, "r") as f:
+        data = f["data"]
+        env_args = json.loads(data.attrs["env_args"])
+        assert env_args["env_name"] == "Lift" and env_args["type"] == 1
+        kwargs = env_args["env_kwargs"]
+        assert kwargs["robots"] == "Panda" and kwargs["control_freq"] == 20
+        assert kwargs["controller_configs"]["body_parts"]["right"]["input_type"] == "absolute"
+        assert 0 < data.attrs["expert_success_rate"] <= 1 and data.attrs["attempts"] >= 2
+        demos = sorted(k for k in data if k.startswith("demo_"))
+        assert demos == ["demo_0", "demo_1"]
+        total = 0
+        for name in demos:
+            g = data[name]
+            T = int(g.attrs["num_samples"])
+            total += T
+            assert T > 10 and "<mujoco" in g.attrs["model_file"]
+            assert g["states"].ndim == 2 and g["states"].shape[0] == T
+            assert g["actions"].shape == (T, 7) and g["actions_abs"].shape == (T, 7)
+            assert g["rewards"].shape == (T,) and g["dones"].shape == (T,)
+            assert g["dones"][-1] == 1 and g["dones"][:-1].sum() == 0
+            assert g["rewards"][-1] == 1  # the sparse reward: the episode ends solved
+            # Delta actions are normalised to [-1, 1]; gripper commands are -1 (open) or +1 (closed).
+            assert np.abs(g["actions"][()]).max() <= 1 + 1e-9
+            assert set(np.unique(g["actions_abs"][:, 6])) <= {-1.0, 1.0}
+            for which in ("obs", "next_obs"):
+                for key in LOW_DIM_KEYS:
+                    assert g[f"{which}/{key}"].shape[0] == T, (which, key)
+            assert g["obs/robot0_eef_pos"].shape == (T, 3) and g["obs/robot0_eef_quat"].shape == (T, 4)
+            # next_obs[t] is obs[t + 1].
+            np.testing.assert_allclose(g["next_obs/object"][:-1], g["obs/object"][1:])
+        assert data.attrs["total"] == total
+        train, valid = [list(f[f"mask/{k}"][()]) for k in ("train", "valid")]
+        assert sorted(train + valid) == [b"demo_0", b"demo_1"] and len(valid) == 1
+
+
+def test_validate_replays_to_success(lift_file):
+    proc = run("--validate", lift_file)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "replay success rate 1.000 (2/2)" in proc.stdout, proc.stdout
+
+
+def test_same_seed_same_file(lift_file, tmp_path):
+    again = tmp_path / "again.hdf5"
+    generate(again)
+    with h5py.File(lift_file, "r") as a, h5py.File(again, "r") as b:
+        for name in ("demo_0", "demo_1"):
+            np.testing.assert_array_equal(a[f"data/{name}/states"][()], b[f"data/{name}/states"][()])
+            np.testing.assert_array_equal(a[f"data/{name}/actions_abs"][()], b[f"data/{name}/actions_abs"][()])
+
+
+@pytest.mark.parametrize("key", ["data/demo_1/actions_abs", "data/demo_0/obs/robot0_eef_pos", "mask/valid"])
+def test_missing_key_is_a_clean_error(lift_file, tmp_path, key):
+    broken = tmp_path / "broken.hdf5"
+    shutil.copy(lift_file, broken)
+    with h5py.File(broken, "a") as f:
+        del f[key]
+    proc = run("--validate", broken, timeout=120)
+    assert proc.returncode != 0, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and key in errors[0], proc.stderr
+
+
+def test_missing_file_is_a_clean_error(tmp_path):
+    proc = run("--validate", tmp_path / "nope.hdf5", timeout=120)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert [line for line in proc.stderr.splitlines() if line.startswith("error:")], proc.stderr
