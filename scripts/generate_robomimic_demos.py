@@ -26,23 +26,27 @@ Stored actions
     (input_type "delta", input_ref_frame "base", goal relative to the achieved pose) needs to reach that target:
     pos = R_base^T (p_target - p_eef) / 0.05 and rot = R_base^T axis-angle(R_target R_eef^T) / 0.5, clipped to
     [-1, 1] (0.05 m and 0.5 rad are the default output_max). p_eef, R_eef is the grip site pose at that step.
-    Where no clipping happened, replaying `actions` with the delta controller gives the same goals.
+    Checked on lift: replaying `actions` with that delta controller succeeds (5/5, qpos within 1e-2).
   * env_args stores the kwargs passed to robosuite.make, so its controller is the ABSOLUTE one (matches
     actions_abs). To roll out a policy trained on `actions`, set input_type "delta" and input_ref_frame "base".
 
-Expert status (measured; see docs/robomimic_data.md for the numbers and commands)
-  * lift, can, square: working experts.
-  * tool_hang, transport: see EXPERT_NOTES below and the docs table; they are not claimed to work unless the
-    measured rate says so.
+Expert status (measured at nice 19 on a shared 2-core machine; commands and times in docs/robomimic_data.md)
+  * lift: 20/20 attempts succeeded (ph), 12/12 (mh).   * can: 10/10 (ph), 6/6 (mh).
+  * square: 10/10 (ph), 6/6 (mh).
+  * transport (two Pandas, lid off, trash to the trash bin, hammer handed over and dropped in the target bin):
+    works only PARTLY: 10 kept of 13 attempts (0.77) for ph, 6 of 7 (0.86) for mh; failures are discarded.
+  * tool_hang: NO expert (the frame must be stood upright with a tilted wrist and inserted into a ~1 cm hole);
+    `--task tool_hang` exits with an error instead of writing anything.
 
-Reproducibility: `--seed` seeds numpy (robot joint init noise), the env's own rng (object placement, passed to
-robosuite.make as `seed`) and the operator noise, so the same command gives the same file.
+Reproducibility: `--seed` seeds the env's own rng (object placement and the robot's initial joint noise; passed to
+robosuite.make as `seed`), the global numpy rng and the operator noise, so the same command gives the same file.
 """
 import json
 import os
 import sys
 import time
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
 from typing import Callable, Dict, Iterator, List, Literal, Optional
 
@@ -147,6 +151,7 @@ class Arm:
         self.pos = env.sim.data.site_xpos[self.site].copy()
         self.rot = env.sim.data.site_xmat[self.site].reshape(3, 3).copy()
         self.grip = OPEN
+        self.yaw0 = float(np.arctan2(-self.rot[0, 0], self.rot[1, 0]))  # yaw of the reset pose (DOWN has yaw 0)
 
     def eef(self):
         """Achieved grip-site pose (position (3,), rotation (3, 3))."""
@@ -158,7 +163,7 @@ class Arm:
 
     def move(self, pos, rot=None, grip=None, steps: int = 20, pause: bool = True) -> Iterator[np.ndarray]:
         rot = self.rot if rot is None else rot
-        n = max(1, int(round(steps * self.speed)))
+        n = max(1, round(steps * self.speed))
         slerp = Slerp([0, 1], Rotation.from_matrix([self.rot, rot]))
         start = self.pos.copy()
         self.grip = self.grip if grip is None else grip
@@ -273,7 +278,97 @@ def expert_square(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     yield from arm.hold(10)
 
 
-EXPERT_NOTES = {}  # filled in for experts that are attempts rather than working experts
+def grip_yaw(arm: Arm, closing_yaw: float, period: float = np.pi) -> float:
+    """Gripper yaw whose fingers close along the world direction `closing_yaw`, nearest the arm's reset yaw."""
+    return nearest_yaw(closing_yaw - np.pi / 2, period, arm.yaw0)
+
+
+def in_parallel(arms: List[Arm], *plans) -> Iterator[np.ndarray]:
+    """Step several arms' plans together (one per arm, None = hold still) until all are done."""
+    plans = [iter(p) if p is not None else iter(()) for p in plans] + [iter(())] * (len(arms) - len(plans))
+    while True:
+        actions, alive = [], False
+        for arm, plan in zip(arms, plans):
+            a = next(plan, None)
+            alive |= a is not None
+            actions.append(arm.action() if a is None else a)
+        if not alive:
+            return
+        yield np.concatenate(actions)
+
+
+def pick(env, arm: Arm, pos_fn, rot, lift_to: float, approach: float = 0.10) -> Iterator[np.ndarray]:
+    """Top-down pick: above, down to pos_fn() (read again just before descending), close, up to z = lift_to."""
+    yield from arm.move(pos_fn() + [0, 0, approach], rot, OPEN, steps=30)
+    yield from arm.move(pos_fn(), steps=20)
+    yield from arm.grasp()
+    yield from arm.move([arm.pos[0], arm.pos[1], lift_to], steps=20)
+
+
+def place(arm: Arm, xy, z: float, carry_z: float) -> Iterator[np.ndarray]:
+    yield from arm.move([xy[0], xy[1], carry_z], steps=40)
+    yield from arm.settle()
+    yield from arm.move([xy[0], xy[1], z], steps=20)
+    yield from arm.release()
+    yield from arm.move([arm.pos[0], arm.pos[1], carry_z], steps=20)
+
+
+def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
+    """robot0 (y < 0) lifts the lid off the start bin and hands the hammer over the gap to robot1 (y > 0), which
+    first moves the trash cube from the target bin to the trash bin and finally drops the hammer in the target bin."""
+    a0, a1 = arms
+    tr = env.transport
+    sim = env.sim
+    bins = {n: sim.data.body_xpos[sim.model.body_name2id(tr.objects[n].root_body)].copy()
+            for n in ("start_bin", "target_bin", "trash_bin")}
+    carry = 1.10  # above the bin walls (top at z = 0.95)
+    handle_rot = sim.data.geom_xmat[tr.lid_handle_geom_ids[0]].reshape(3, 3)
+    lid_rot = down(grip_yaw(a0, np.arctan2(handle_rot[1, 0], handle_rot[0, 0])))
+    trash_rot = down(grip_yaw(a1, body_yaw(env, tr.trash_body_id), np.pi / 2))
+    lid_aside = [-0.20, bins["start_bin"][1]]  # empty table next to the start bin
+    # 1. In parallel: lid off and aside (robot0), trash into the trash bin (robot1).
+    yield from in_parallel(
+        arms,
+        chain(pick(env, a0, lambda: tr.lid_handle_pos - [0, 0, 0.005], lid_rot, carry),
+              place(a0, lid_aside, 0.86, carry)),
+        chain(pick(env, a1, lambda: sim.data.body_xpos[tr.trash_body_id].copy(), trash_rot, carry),
+              place(a1, bins["trash_bin"][:2], 0.90, carry)))
+    # 2. robot0 picks the hammer by the handle, just on the head side of its middle (the handle is the body's z axis,
+    # the head at +z), turns it so the handle's free end points at robot1 (+y), and holds it over the gap.
+    pay = tr.payload_body_id
+    def hammer_axis():
+        return sim.data.body_xmat[pay].reshape(3, 3)[:, 2].copy()
+    axis = hammer_axis()
+    grasp0 = lambda: sim.data.body_xpos[pay] + 0.03 * hammer_axis()
+    rot0 = down(grip_yaw(a0, np.arctan2(axis[1], axis[0]) + np.pi / 2))
+    yield from in_parallel(arms, pick(env, a0, grasp0, rot0, carry),
+                           a1.move([0.0, 0.30, carry], down(a1.yaw0), OPEN, steps=40))
+    axis = hammer_axis()
+    turn = wrap(np.pi / 2 - np.arctan2(-axis[1], -axis[0]))  # -axis (towards the handle end) -> +y
+    centre = sim.data.body_xpos[pay].copy()
+    offset = rot_z(turn) @ (centre - a0.eef()[0])
+    handover = np.array([0.0, -0.02, carry])  # where the hammer's centre is held
+    yield from in_parallel(arms, chain(a0.move(handover - offset, rot_z(turn) @ a0.rot, steps=50), a0.settle()))
+    # 3. robot1 grasps the handle near its free end, robot0 lets go and backs off.
+    axis = hammer_axis()
+    grasp1 = sim.data.body_xpos[pay] - 0.07 * axis
+    rot1 = down(grip_yaw(a1, np.arctan2(axis[1], axis[0]) + np.pi / 2))
+    yield from in_parallel(arms, None, chain(a1.move(grasp1 + [0, 0, 0.08], rot1, OPEN, steps=30),
+                                             a1.move(grasp1, steps=20), a1.settle(), a1.grasp()))
+    yield from in_parallel(arms, chain(a0.release(), a0.move(a0.pos + [0, -0.15, 0.05], steps=20)))
+    # 4. robot1 lowers the hammer into the target bin.
+    centre = sim.data.body_xpos[pay].copy()
+    offset = centre - a1.eef()[0]
+    target = bins["target_bin"]
+    yield from in_parallel(arms, None, place(a1, target[:2] - offset[:2], 0.87 - offset[2], carry))
+    yield from in_parallel(arms, a0.hold(10), a1.hold(10))
+
+
+# Tasks accepted on the command line that have no scripted expert (yet), with the reason.
+NO_EXPERT = {
+    "tool_hang": "ToolHang needs the frame regrasped and stood upright with a tilted wrist, then inserted into a "
+                 "~1 cm mount hole, then the tool hung by its hole on the hook; no scripted expert was written",
+}
 
 
 @dataclass
@@ -289,6 +384,7 @@ TASKS: Dict[str, Task] = {
     "lift": Task("Lift", expert_lift, 400),
     "can": Task("PickPlaceCan", expert_can, 600),
     "square": Task("NutAssemblySquare", expert_square, 700),
+    "transport": Task("TwoArmTransport", expert_transport, 1200, robots=["Panda", "Panda"]),
 }
 
 
@@ -397,7 +493,7 @@ def rollout(env, task: Task, op: Operator, rng: np.random.Generator) -> Optional
 
 def split_masks(names: List[str], rng: np.random.Generator) -> Dict[str, List[str]]:
     """90/10 train/valid split (at least one valid demo when there are two or more)."""
-    n_valid = max(1, int(round(0.1 * len(names)))) if len(names) >= 2 else 0
+    n_valid = max(1, round(0.1 * len(names))) if len(names) >= 2 else 0
     perm = rng.permutation(len(names))
     valid = sorted((names[i] for i in perm[:n_valid]), key=lambda s: int(s.split("_")[1]))
     return {"train": [n for n in names if n not in valid], "valid": valid}
@@ -418,11 +514,13 @@ def write_demo(group: h5py.Group, ep: dict):
 
 
 def generate(args: Args):
+    if args.task in NO_EXPERT:
+        raise DatasetError(f"no scripted expert for task '{args.task}': {NO_EXPERT[args.task]}")
     task = TASKS[args.task]
     out = Path(args.out) if args.out else REPO / "data" / "robomimic" / args.task / args.quality / "low_dim_v15.hdf5"
     out.parent.mkdir(parents=True, exist_ok=True)
     max_attempts = args.max_attempts or 3 * args.num_demos + 10
-    np.random.seed(args.seed)  # robosuite draws the robot's initial joint noise from the global numpy rng
+    np.random.seed(args.seed)  # in case anything draws from the global numpy rng (placement uses the env's rng)
     rng = np.random.default_rng(args.seed + 1)  # operator noise, pauses, regrasps, the train/valid split
     kwargs = env_kwargs_for(task)
     env = make_env(task.env_name, kwargs, seed=args.seed)
