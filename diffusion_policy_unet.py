@@ -578,7 +578,7 @@ def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str
         done[n:] = True  # padding envs of a short last round
         best = np.zeros(num_envs)
         success = np.zeros(num_envs, dtype=bool)
-        recorded = [i for i in range(min(n, args.video_episodes if video_dir else 0))]
+        recorded = [i for i in range(n) if video_dir and first + i < args.video_episodes]  # the first episodes only
         frames = {i: [envs.envs[i].render()] for i in recorded}
         t = 0
         while t < args.max_episode_steps and not done.all():
