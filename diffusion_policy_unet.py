@@ -812,7 +812,7 @@ if __name__ == "__main__":
         eval_start = time.time()
         result = evaluate(ema, normalizer, diffusion, args, device, video_dir and os.path.join(video_dir, str(step)),
                           desc=f"eval @ {step}")
-        result.update(step=step, train_seconds=round(train_seconds, 1), eval_seconds=round(time.time() - eval_start, 1))
+        result.update(step=step, train_seconds=round(train_seconds, 3), eval_seconds=round(time.time() - eval_start, 3))
         history.append(result)
         write_json(eval_path, {"evaluations": history, "summary": summarize(history)})
         writer.add_scalar("eval/score", result["score"], step)

@@ -178,6 +178,7 @@ def test_keypoints_match_dataset(pusht, pusht_zarr):
     np.testing.assert_allclose(obs[:, 18:], state[:, :2], atol=1e-4)
 
 
+@needs_real_pusht  # the generated fixture's keypoints come from block_keypoints itself, so it would prove nothing
 def test_env_observation_matches_dataset_frame(pusht, pusht_zarr):
     """Put the simulator in a recorded state: its observation, through state_to_obs, is the recorded one."""
     data = pusht.load_pusht_zarr(pusht_zarr)

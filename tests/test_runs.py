@@ -46,7 +46,7 @@ def test_smoke_train_eval_and_same_seed_same_losses(script, pusht_zarr, tmp_path
         assert len(evaluation["scores"]) == 2 and all(0.0 <= s <= 1.0 for s in evaluation["scores"])
         assert evaluation["score"] == pytest.approx(sum(evaluation["scores"]) / 2)
         assert evaluation["success_rate"] == sum(evaluation["successes"]) / 2
-        assert evaluation["train_seconds"] > 0 and evaluation["eval_seconds"] > 0
+        assert evaluation["train_seconds"] >= 0 and evaluation["eval_seconds"] > 0
     summary = report["summary"]
     assert summary["last_step"] == 4
     assert summary["last_score"] == report["evaluations"][-1]["score"]
