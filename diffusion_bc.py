@@ -420,9 +420,9 @@ class DiffusionBCNet(nn.Module):
 
     def __init__(self, obs_dim: int, action_dim: int, horizon: int, obs_steps: int, network: str = "mlp-sieve",
                  embed_dim: int = 128, hidden_dim: int = 512, trans_dim: int = 64, n_heads: int = 16,
-                 n_layers: int = 4):
+                 n_layers: int = 4, num_steps: int = 50):
         super().__init__()
-        self.network, self.num_steps = network, None
+        self.network, self.num_steps = network, num_steps  # the step input is k / num_steps
         y_dim = horizon * action_dim
         self.obs_embed = nn.Sequential(nn.Linear(obs_dim, embed_dim), nn.LeakyReLU(), nn.Linear(embed_dim, embed_dim))
         self.action_embed = nn.Sequential(nn.Linear(y_dim, embed_dim), nn.LeakyReLU(),
@@ -462,10 +462,8 @@ class DiffusionBCNet(nn.Module):
 
 
 def build_model(args, obs_dim: int, action_dim: int) -> DiffusionBCNet:
-    net = DiffusionBCNet(obs_dim, action_dim, args.horizon, args.obs_steps, args.network, args.embed_dim,
-                         args.hidden_dim, args.trans_dim, args.n_heads, args.n_layers)
-    net.num_steps = args.diffusion_steps  # the step input is k / K
-    return net
+    return DiffusionBCNet(obs_dim, action_dim, args.horizon, args.obs_steps, args.network, args.embed_dim,
+                          args.hidden_dim, args.trans_dim, args.n_heads, args.n_layers, args.diffusion_steps)
 
 
 # -------------------------------------------------------------------------------------------------------- diffusion
