@@ -58,6 +58,16 @@ def assert_clean_error(proc: subprocess.CompletedProcess, *fragments: str):
     return errors[0]
 
 
+def assert_same_weights(expected: dict, actual: dict):
+    """Two checkpoints hold bit-identical model and EMA weights (what an uninterrupted and a resumed run must share)."""
+    import torch
+
+    for part in ("model", "ema"):
+        assert expected[part].keys() == actual[part].keys(), part
+        for name, tensor in expected[part].items():
+            assert torch.equal(tensor, actual[part][name]), (part, name)
+
+
 def write_pusht_zarr(path, state, action, keypoint, episode_ends, chunk_rows=64):
     """Write a replay buffer in the layout of pusht_cchi_v7_replay.zarr (zarr v2, data/ and meta/)."""
     import zarr

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import NET_TINY, REPO, assert_clean_error, load_script, run_script
+from conftest import NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, run_script
 
 h5py = pytest.importorskip("h5py")
 pytest.importorskip("robosuite")
@@ -312,9 +312,7 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, lift_hdf5
     assert "resumed" in proc.stdout
     resumed = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert resumed["step"] == 4
-    for part in ("model", "ema"):
-        for name, tensor in final[part].items():
-            assert torch.equal(tensor, resumed[part][name]), (part, name)
+    assert_same_weights(final, resumed)
     report = json.loads((run_dir / "eval.json").read_text())
     assert [e["step"] for e in report["evaluations"]] == [2, 4]
     # eval-only needs no dataset: the env comes from the checkpoint's env_args; video when a renderer works

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import REPO, SCRIPTS, assert_clean_error, run_script
+from conftest import REPO, SCRIPTS, assert_clean_error, assert_same_weights, run_script
 
 each_script = pytest.mark.parametrize("script", SCRIPTS)
 NETWORK_NAME = {"dit1dlnet_pusht": "DiT1dLnet", "diffusion_policy_unet": "ConditionalUnet1D",
@@ -88,9 +88,7 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(script, pusht_zarr,
     assert "resumed" in proc.stdout
     resumed = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert resumed["step"] == 6
-    for part in ("model", "ema"):
-        for name, tensor in final[part].items():
-            assert torch.equal(tensor, resumed[part][name]), (part, name)
+    assert_same_weights(final, resumed)
     report = json.loads((run_dir / "eval.json").read_text())
     assert [e["step"] for e in report["evaluations"]] == [3, 6]
     # the normalizer statistics travel with the checkpoint: evaluate with no dataset anywhere in reach
