@@ -1,6 +1,7 @@
 """Model size and speed of DiT1dLnet, Diffusion Policy's UNet and DiffusionBC, side by side (the paper's Table 4).
 
-It builds each network with its script's default sizes, exactly as the script builds it, and measures in one
+It builds each network with its script's defaults for the configuration's --env-id (the flags a user leaves out,
+DDPM steps included), exactly as the script builds it, and measures in one
 process, interleaving the models (A, B, C, A, B, C, ...) after a warm-up so that drifts in machine load hit all
 three alike:
 - parameters;
@@ -28,11 +29,13 @@ import tyro
 
 REPO = Path(__file__).resolve().parents[1]
 
-# name -> script; the scripts hold the network classes and their default Args
-METHODS = {"DiT1dLnet": "dit1dlnet_pusht", "UNet (Chi)": "diffusion_policy_unet",
-           "DiffusionBC (MLP sieve)": "diffusion_bc"}
-# Low-dim configurations: observation size, action size and each family's DDPM steps (Table A1: 5 on Push-T, 50
-# otherwise; DiffusionBC always 50, plus 8 Diffusion-X passes).
+# name -> {configuration: script}; the scripts hold the network classes and their default Args
+METHODS = {"DiT1dLnet": {"lift-ph": "dit1dlnet_robomimic", "pusht": "dit1dlnet_pusht"},
+           "UNet (Chi)": {"lift-ph": "diffusion_policy_unet", "pusht": "diffusion_policy_unet"},
+           "DiffusionBC (MLP sieve)": {"lift-ph": "diffusion_bc", "pusht": "diffusion_bc"}}
+# Low-dim configurations (each is a script's --env-id): observation size, action size, and the DDPM steps of the
+# equal-passes comparison (Table A1: 5 on Push-T, 50 otherwise). Each method's own default comes from its script:
+# DiffusionBC always takes 50, plus 8 Diffusion-X passes.
 CONFIGS = {"lift-ph": {"obs_dim": 19, "action_dim": 10, "diffusion_steps": 50},
            "pusht": {"obs_dim": 20, "action_dim": 2, "diffusion_steps": 5}}
 # The paper's Table 4 (Lift-ph, RTX A6000): parameters (M) and inference time (s).
@@ -71,17 +74,18 @@ def load_script(name):
 class Method:
     """One network at its script's defaults, for one configuration."""
 
-    def __init__(self, name, script, config, device):
+    def __init__(self, name, script, env_id, config, device):
         self.name, self.script, self.device = name, script, device
-        defaults = script.Args()
+        defaults = script.Args(env_id=env_id)
+        if hasattr(script, "set_benchmark_defaults"):  # the baselines' defaults that depend on --env-id
+            script.set_benchmark_defaults(defaults)
         self.horizon, self.obs_steps = defaults.horizon, defaults.obs_steps
         self.obs_dim, self.action_dim = config["obs_dim"], config["action_dim"]
         is_dbc = hasattr(defaults, "extra_sample_steps")
-        self.default_steps = defaults.diffusion_steps if is_dbc else config["diffusion_steps"]
+        self.default_steps = defaults.diffusion_steps
         self.extra_steps = defaults.extra_sample_steps if is_dbc else 0
         self.equal_steps = config["diffusion_steps"]
         self.batch_size = defaults.batch_size
-        defaults.diffusion_steps = self.default_steps
         self.model = script.build_model(defaults, self.obs_dim, self.action_dim).to(device)
         self.params = sum(p.numel() for p in self.model.parameters())
         self.ddpm = {k: script.DDPM(k, device) for k in {self.default_steps, self.equal_steps}}
@@ -165,14 +169,15 @@ if __name__ == "__main__":
         torch.set_num_threads(args.threads)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
     torch.manual_seed(0)
-    scripts = {name: load_script(module) for name, module in METHODS.items()}
+    scripts = {module: load_script(module) for per_config in METHODS.values() for module in set(per_config.values())}
     results = {"machine": {"device": torch.cuda.get_device_name() if device.type == "cuda" else "CPU",
                            "processor": platform.processor() or platform.machine(), "torch": torch.__version__,
                            "threads": torch.get_num_threads(), "cpu_count": os.cpu_count()},
                "repeats": args.repeats, "warmup": args.warmup, "eval_batch": args.eval_batch,
                "train_batch": args.train_batch, "configs": {}}
     for config in args.configs:
-        methods = [Method(name, script, CONFIGS[config], device) for name, script in scripts.items()]
+        methods = [Method(name, scripts[per_config[config]], config, CONFIGS[config], device)
+                   for name, per_config in METHODS.items()]
         with torch.no_grad():
             b1_default = measure(methods, lambda m: m.infer(1, m.default_steps, m.extra_steps), args.repeats,
                                  args.warmup)

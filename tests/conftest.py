@@ -1,4 +1,5 @@
-"""Shared helpers: the real Push-T data when ../shared/data has it, a small generated replay buffer otherwise."""
+"""Shared helpers: the real Push-T data when ../shared/data has it, a small generated replay buffer otherwise, and
+two generated robomimic Lift demos."""
 import importlib.util
 import os
 import subprocess
@@ -125,3 +126,14 @@ def small_zarr(tmp_path_factory):
 @pytest.fixture(scope="session")
 def pusht():
     return load_script("dit1dlnet_pusht")
+
+
+@pytest.fixture(scope="session")
+def lift_hdf5(tmp_path_factory) -> Path:
+    """Two scripted Lift demos in the robomimic layout, with actions_abs (scripts/generate_robomimic_demos.py)."""
+    path = tmp_path_factory.mktemp("robomimic") / "low_dim_v15.hdf5"
+    proc = subprocess.run([sys.executable, str(REPO / "scripts" / "generate_robomimic_demos.py"), "--task", "lift",
+                           "--num-demos", "2", "--out", str(path)], cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return path

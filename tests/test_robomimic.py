@@ -4,7 +4,6 @@ eval-only, bad input)."""
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -31,17 +30,6 @@ def run(args: list, cwd, tiny: bool = True, **kwargs) -> subprocess.CompletedPro
 @pytest.fixture(scope="session")
 def rm():
     return load_script(SCRIPT)
-
-
-@pytest.fixture(scope="session")
-def lift_hdf5(tmp_path_factory) -> Path:
-    """Two scripted Lift demos in the robomimic layout, with actions_abs (scripts/generate_robomimic_demos.py)."""
-    path = tmp_path_factory.mktemp("robomimic") / "low_dim_v15.hdf5"
-    proc = subprocess.run([sys.executable, str(REPO / "scripts" / "generate_robomimic_demos.py"), "--task", "lift",
-                           "--num-demos", "2", "--out", str(path)], cwd=REPO, capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    return path
 
 
 def only_run_dir(cwd) -> Path:
