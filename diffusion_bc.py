@@ -443,6 +443,34 @@ def reset_to_demo(env, model_file: str, state: np.ndarray):
             controller.update_initial_joints(env.sim.data.qpos[controller.qpos_index])
 
 
+# robosuite OSC_POSE's default output_max, with which robomimic's datasets were recorded: a delta action of 1 moves
+# the target by 5 cm, or turns it by 0.5 rad.
+DELTA_POS_SCALE, DELTA_ROT_SCALE = 0.05, 0.5
+
+
+def delta_to_absolute_actions(env, states: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    """(T, 7R) robomimic delta actions -> (T, 7R) absolute world-frame [pos, axis-angle, gripper] per arm.
+
+    robomimic's actions drive robosuite's default controller: OSC_POSE with input_type "delta" in the robot's base
+    frame B, relative to the achieved grip-site pose (p, R) of that step. Its target is p + B (0.05 clip(d_pos))
+    and Rot(B 0.5 clip(d_rot)) R, so putting the simulator in each recorded state gives the absolute action (as
+    Diffusion Policy converts robomimic's data). The gripper command is the same in both.
+    """
+    absolute = np.array(deltas, dtype=np.float64)
+    for t, state in enumerate(states):
+        env.sim.set_state_from_flattened(state)
+        env.sim.forward()
+        for r, robot in enumerate(env.robots):
+            delta = np.clip(deltas[t, ENV_ARM_DIM * r:ENV_ARM_DIM * r + 6], -1, 1)
+            site = robot.eef_site_id["right"]
+            pos, rot = env.sim.data.site_xpos[site], env.sim.data.site_xmat[site].reshape(3, 3)
+            base = env.sim.data.body_xmat[env.sim.model.body_name2id(robot.robot_model.root_body)].reshape(3, 3)
+            absolute[t, ENV_ARM_DIM * r:ENV_ARM_DIM * r + 3] = pos + base @ (delta[:3] * DELTA_POS_SCALE)
+            target = axis_angle_to_matrix(base @ (delta[3:] * DELTA_ROT_SCALE)) @ rot
+            absolute[t, ENV_ARM_DIM * r + 3:ENV_ARM_DIM * r + 6] = matrix_to_axis_angle(target)
+    return absolute
+
+
 def env_worker(pipe, env_args: dict, obs_keys: list, render: bool):
     """One robosuite env in its own process, driven through a pipe.
 
@@ -696,7 +724,8 @@ def read_array(group, key: str, path: str, where: str) -> np.ndarray:
 
 def load_robomimic_hdf5(path: str, env_id: str, obs_keys: list) -> dict:
     """Read and validate a robomimic low-dim file: the `data` attribute env_args (JSON: env_name, type,
-    env_kwargs) and, per demo data/demo_<i>, obs/<key> (T, D) and actions_abs (T, 7 per arm)."""
+    env_kwargs) and, per demo data/demo_<i>, obs/<key> (T, D) and actions_abs (T, 7 per arm). A file without
+    actions_abs, such as robomimic's own, has its delta `actions` converted along its `states`."""
     try:
         f = h5py.File(path, "r")
     except Exception as exc:
@@ -722,19 +751,37 @@ def load_robomimic_hdf5(path: str, env_id: str, obs_keys: list) -> dict:
         demos = sorted((k for k in data if re.fullmatch(r"demo_\d+", k)), key=lambda k: int(k.split("_")[1]))
         if not demos:
             raise UserError(f"{path} has no 'data/demo_<i>' groups")
-        obs, actions, lengths, widths = [], [], [], None
+        obs, actions, lengths, widths, converter = [], [], [], None, None
         for name in demos:
             where = f"data/{name}"
             group = data[name]
-            if "actions_abs" not in group:
-                raise UserError(f"{path} has no '{where}/actions_abs': this script learns absolute end-effector "
-                                f"actions, and robomimic's 'actions' are deltas; generate demos that have them with "
-                                f"`python scripts/generate_robomimic_demos.py --task {task} --quality "
+            source = "actions_abs"
+            if "actions_abs" not in group and "actions" in group and "states" in group:
+                source = "actions"  # robomimic's own files: delta actions, converted along the recorded states
+            if source not in group:
+                raise UserError(f"{path} has no '{where}/actions_abs', nor the 'actions' and 'states' to convert "
+                                f"from: this script learns absolute end-effector actions; generate demos that have "
+                                f"them with `python scripts/generate_robomimic_demos.py --task {task} --quality "
                                 f"{task_of(env_id)[1]} --num-demos 200`")
-            action = read_array(group, "actions_abs", path, where)
+            action = read_array(group, source, path, where)
             if action.ndim != 2 or action.shape[1] != ENV_ARM_DIM * n_arms or len(action) == 0:
-                raise UserError(f"{path}: '{where}/actions_abs' has shape {action.shape}, expected "
+                raise UserError(f"{path}: '{where}/{source}' has shape {action.shape}, expected "
                                 f"(T, {ENV_ARM_DIM * n_arms}) ([pos, axis-angle, gripper] for {n_arms} arm(s))")
+            if source == "actions":
+                states = read_array(group, "states", path, where)
+                if states.ndim != 2 or len(states) != len(action):
+                    raise UserError(f"{path}: '{where}/states' has shape {states.shape}, expected "
+                                    f"({len(action)}, S), one simulator state per action")
+                if converter is None:
+                    tqdm.write(f"{path} has no actions_abs: converting its delta actions to absolute ones along "
+                               f"the recorded states (robosuite)")
+                    converter = make_robosuite_env(env_args)
+                    converter.reset()
+                try:
+                    action = delta_to_absolute_actions(converter, states, action)
+                except Exception as exc:  # e.g. states recorded with another robosuite version's model
+                    raise UserError(f"{path}: converting '{where}/actions' to absolute actions failed "
+                                    f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})")
             parts = []
             for key in obs_keys:
                 part = read_array(group, f"obs/{key}", path, where)
@@ -749,12 +796,14 @@ def load_robomimic_hdf5(path: str, env_id: str, obs_keys: list) -> dict:
             elif [p.shape[1] for p in parts] != widths:
                 raise UserError(f"{path}: '{where}/obs' has widths {[p.shape[1] for p in parts]} for "
                                 f"{', '.join(obs_keys)}, the first demo {widths}")
-            for key, value in [("actions_abs", action)] + list(zip([f"obs/{k}" for k in obs_keys], parts)):
+            for key, value in [(source, action)] + list(zip([f"obs/{k}" for k in obs_keys], parts)):
                 if not np.isfinite(value).all():
                     raise UserError(f"{path}: '{where}/{key}' contains NaN or inf values; the dataset is corrupt")
             obs.append(np.concatenate(parts, axis=1))
             actions.append(action)
             lengths.append(len(action))
+        if converter is not None:
+            converter.close()
     return {"obs": np.concatenate(obs).astype(np.float32),
             "action": env_to_policy_action(np.concatenate(actions)).astype(np.float32),
             "episode_ends": np.cumsum(lengths).astype(np.int64), "env_args": env_args,

@@ -26,7 +26,7 @@ Stored actions
     (input_type "delta", input_ref_frame "base", goal relative to the achieved pose) needs to reach that target:
     pos = R_base^T (p_target - p_eef) / 0.05 and rot = R_base^T axis-angle(R_target R_eef^T) / 0.5, clipped to
     [-1, 1] (0.05 m and 0.5 rad are the default output_max). p_eef, R_eef is the grip site pose at that step.
-    Checked on lift: replaying `actions` with that delta controller succeeds (5/5, qpos within 1e-2).
+    tests/test_robomimic.py converts them back (dit1dlnet_robomimic.delta_to_absolute_actions) to actions_abs.
   * env_args stores the kwargs passed to robosuite.make, so its controller is the ABSOLUTE one (matches
     actions_abs). To roll out a policy trained on `actions`, set input_type "delta" and input_ref_frame "base".
 
@@ -433,14 +433,17 @@ def low_dim(obs: dict, keys: List[str]) -> Dict[str, np.ndarray]:
 
 def delta_action(env, robot: int, a: np.ndarray) -> np.ndarray:
     """Absolute world-frame command -> OSC_POSE delta action in the robot's base frame (see module docstring)."""
+    # After env.step, MuJoCo's site poses still describe the state before the last physics step. robosuite's
+    # controller sees fresh ones (env.step runs sim.forward before it sets the goal), and so must this.
+    env.sim.forward()
     site = env.robots[robot].eef_site_id["right"]
     p = env.sim.data.site_xpos[site]
     r = env.sim.data.site_xmat[site].reshape(3, 3)
     base = env.sim.data.body_xmat[env.sim.model.body_name2id(env.robots[robot].robot_model.root_body)]
     base = base.reshape(3, 3)
     dpos = base.T @ (a[:3] - p) / DELTA_POS_SCALE
-    drot = base.T @ (Rotation.from_rotvec(a[3:6]).as_matrix() @ r.T)
-    drot = Rotation.from_matrix(drot).as_rotvec() / DELTA_ROT_SCALE
+    # the turn from the achieved to the target orientation, as a rotation vector in the base frame
+    drot = base.T @ Rotation.from_matrix(Rotation.from_rotvec(a[3:6]).as_matrix() @ r.T).as_rotvec() / DELTA_ROT_SCALE
     return np.concatenate([np.clip(dpos, -1, 1), np.clip(drot, -1, 1), a[6:7]])
 
 

@@ -164,9 +164,27 @@ def _nan_obs(f):
     f["data/demo_0/obs/object"][3, 0] = np.nan
 
 
+def _delta_only(f, keep_states=True):
+    """A file like robomimic's own: delta `actions` and `states`, no actions_abs."""
+    for name in [k for k in f["data"] if k.startswith("demo_")]:
+        del f[f"data/{name}/actions_abs"]
+        if not keep_states:
+            del f[f"data/{name}/states"]
+
+
+def _short_states(f):
+    _delta_only(f)
+    states = f["data/demo_0/states"][()]
+    del f["data/demo_0/states"]
+    f["data/demo_0/states"] = states[:-1]
+
+
 @pytest.mark.parametrize("damage,fragments", [
-    (lambda f: f["data/demo_0"].__delitem__("actions_abs"),
-     ["'data/demo_0/actions_abs'", "absolute", "generate_robomimic_demos.py --task lift --quality ph"]),
+    (lambda f: [f["data/demo_0"].__delitem__(k) for k in ("actions_abs", "actions")],
+     ["'data/demo_0/actions_abs'", "'actions' and 'states'", "absolute",
+      "generate_robomimic_demos.py --task lift --quality ph"]),
+    (lambda f: _delta_only(f, keep_states=False), ["'data/demo_0/actions_abs'", "'actions' and 'states'"]),
+    (_short_states, ["'data/demo_0/states'", "shape", "one simulator state per action"]),
     (lambda f: f["data/demo_1/obs"].__delitem__("object"), ["'data/demo_1/obs/object'"]),
     (lambda f: f["data"].attrs.__delitem__("env_args"), ["'env_args'"]),
     (lambda f: f["data"].attrs.__setitem__("env_args", "{not json"), ["'env_args'", "not JSON"]),
@@ -177,7 +195,7 @@ def _nan_obs(f):
     (_short_obs, ["'data/demo_1/obs/robot0_eef_pos'", "shape"]),
     (_nan_obs, ["'data/demo_0/obs/object'", "NaN"]),
     (lambda f: [f["data"].__delitem__(k) for k in list(f["data"]) if k.startswith("demo_")], ["demo_<i>"]),
-], ids=["no-actions-abs", "no-obs-key", "no-env-args", "env-args-not-json", "other-env", "no-env-kwargs",
+], ids=["no-actions", "delta-without-states", "states-rows", "no-obs-key", "no-env-args", "env-args-not-json", "other-env", "no-env-kwargs",
         "actions-shape", "obs-rows", "nan", "no-demos"])
 def test_malformed_file_names_the_problem(rm, lift_hdf5, tmp_path, damage, fragments):
     path = damaged_copy(lift_hdf5, tmp_path / "damaged.hdf5", damage)
@@ -187,6 +205,73 @@ def test_malformed_file_names_the_problem(rm, lift_hdf5, tmp_path, damage, fragm
     assert "\n" not in message
     for fragment in fragments:
         assert fragment in message, message
+
+
+def test_delta_conversion_matches_robosuites_delta_controller(rm):
+    """delta_to_absolute_actions gives the world-frame target that robosuite's default controller (OSC_POSE, delta,
+    base frame, as robomimic's datasets were recorded) computes from the same state and delta action: on Lift, and
+    on TwoArmTransport, whose robot bases are turned by +-90 degrees. The deltas go beyond +-1 to cover clipping."""
+    import robosuite
+    from robosuite.controllers import load_composite_controller_config
+
+    for env_name, robots in (("Lift", "Panda"), ("TwoArmTransport", ["Panda", "Panda"])):
+        kwargs = dict(robots=robots, has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
+                      ignore_done=True)
+        delta_env = robosuite.make(env_name, **kwargs,
+                                   controller_configs=load_composite_controller_config(controller="BASIC",
+                                                                                        robot="Panda"))
+        abs_env = rm.make_env({"env_name": env_name, "type": 1, "env_kwargs": kwargs})
+        abs_env.reset()
+        rng = np.random.default_rng(0)
+        try:
+            for _ in range(3):
+                delta_env.reset()
+                for _ in range(3):  # move away from the reset pose
+                    delta_env.step(rng.uniform(-1, 1, size=delta_env.action_dim))
+                state = delta_env.sim.get_state().flatten()
+                deltas = rng.uniform(-1.5, 1.5, size=(1, 7 * len(delta_env.robots)))
+                ours = rm.delta_to_absolute_actions(abs_env, state[None], deltas)[0]
+                delta_env.sim.set_state_from_flattened(state)
+                delta_env.sim.forward()
+                for r, robot in enumerate(delta_env.robots):
+                    controller = robot.part_controllers["right"]
+                    controller.update(force=True)
+                    controller.reset_goal()
+                    controller.set_goal(deltas[0, 7 * r:7 * r + 6])
+                    world_pos = controller.origin_pos + controller.origin_ori @ controller.goal_pos
+                    world_rot = controller.origin_ori @ controller.goal_ori
+                    np.testing.assert_allclose(ours[7 * r:7 * r + 3], world_pos, atol=1e-6)
+                    np.testing.assert_allclose(rm.axis_angle_to_matrix(ours[7 * r + 3:7 * r + 6]), world_rot,
+                                               atol=1e-6)
+                    assert ours[7 * r + 6] == deltas[0, 7 * r + 6]  # the gripper command is unchanged
+        finally:
+            delta_env.close()
+            abs_env.close()
+
+
+def test_file_with_only_delta_actions_is_converted(rm, lift_hdf5, tmp_path):
+    """Without actions_abs (robomimic's own files), the loader converts the delta `actions` along the `states`: the
+    result is the recorded absolute command wherever the delta was not clipped, and replays to success."""
+    path = damaged_copy(lift_hdf5, tmp_path / "delta_only.hdf5", _delta_only)
+    converted = rm.load_robomimic_hdf5(str(path), "lift-ph", LIFT_KEYS)
+    recorded = rm.load_robomimic_hdf5(str(lift_hdf5), "lift-ph", LIFT_KEYS)
+    np.testing.assert_array_equal(converted["obs"], recorded["obs"])
+    np.testing.assert_array_equal(converted["episode_ends"], recorded["episode_ends"])
+    with h5py.File(lift_hdf5, "r") as f:
+        deltas = np.concatenate([f[f"data/demo_{i}/actions"][()] for i in range(2)])
+        env_args = json.loads(f["data"].attrs["env_args"])
+        states, model_file = f["data/demo_0/states"][()], f["data/demo_0"].attrs["model_file"]
+    unclipped = np.all(np.abs(deltas[:, :6]) < 1 - 1e-6, axis=1)
+    assert unclipped.mean() > 0.5, unclipped.mean()
+    np.testing.assert_allclose(converted["action"][unclipped], recorded["action"][unclipped], atol=1e-5)
+    env = rm.make_env(env_args)
+    try:
+        rm.reset_to_demo(env, model_file, states[0])
+        for action in rm.policy_to_env_action(converted["action"][:recorded["episode_ends"][0]].astype(np.float64)):
+            env.step(action)
+        assert env._check_success()
+    finally:
+        env.close()
 
 
 def test_missing_key_is_one_clean_error_line(lift_hdf5, tmp_path):
