@@ -452,10 +452,21 @@ class RobosuiteVectorEnv:
     """`num_envs` robosuite envs, each in its own subprocess (MuJoCo steps in parallel), stepped through pipes.
 
     Only the envs named in a call are stepped, so finished episodes cost nothing. A worker that dies is restarted
-    and its episode reported as an error.
+    and its episode reported as an error. Each worker holds about 0.8 GB (robosuite 1.5's Lift, measured), so the
+    envs warn once when the machine has less memory available than they need.
     """
+    GB_PER_ENV = 0.8
 
     def __init__(self, num_envs: int, env_args: dict, obs_keys: list, num_render: int = 0):
+        try:  # Linux; elsewhere no warning
+            with open("/proc/meminfo") as f:
+                available = next(int(line.split()[1]) for line in f if line.startswith("MemAvailable")) / 2 ** 20
+        except (OSError, StopIteration, ValueError):
+            available = None
+        if available is not None and num_envs * self.GB_PER_ENV > available:
+            tqdm.write(f"warning: {num_envs} robosuite env processes need about {num_envs * self.GB_PER_ENV:.0f} GB "
+                       f"and {available:.1f} GB is available; if env processes get killed (each kill fails its "
+                       f"episode), lower --num-envs")
         # forkserver: workers fork from a clean server process, not from this one with its torch and logging threads
         self.context = mp.get_context("forkserver")
         self.env_args, self.obs_keys, self.num_render = env_args, obs_keys, num_render
@@ -473,24 +484,25 @@ class RobosuiteVectorEnv:
 
     def _call(self, commands: dict) -> dict:
         """{env index: (command, value)} -> {env index: reply}, all envs working at once."""
-        sent = {}
+        failed = {}  # env index -> the exception that showed its process is gone
         for i, command in commands.items():
             try:
                 self.pipes[i].send(command)
-                sent[i] = True
             except (BrokenPipeError, ConnectionError, EOFError) as exc:
-                sent[i] = f"the env process died ({type(exc).__name__})"
+                failed[i] = type(exc).__name__
         replies = {}
         for i in commands:
-            try:
-                if sent[i] is not True:
-                    raise ConnectionError(sent[i])
-                replies[i] = self.pipes[i].recv()
-            except (BrokenPipeError, ConnectionError, EOFError) as exc:
-                replies[i] = {"obs": None, "success": False, "frame": None, "render_error": None,
-                              "error": str(exc) or f"the env process died ({type(exc).__name__})"}
-                self.procs[i].kill()
-                self._start(i)
+            if i not in failed:
+                try:
+                    replies[i] = self.pipes[i].recv()
+                    continue
+                except (BrokenPipeError, ConnectionError, EOFError) as exc:
+                    failed[i] = type(exc).__name__
+            replies[i] = {"obs": None, "success": False, "frame": None, "render_error": None,
+                          "error": f"the env process died ({failed[i]}); if the machine ran out of memory, "
+                                   f"lower --num-envs"}
+            self.procs[i].kill()
+            self._start(i)
         return replies
 
     def reset(self, seeds: dict, record: set) -> dict:

@@ -4,6 +4,7 @@ eval-only, bad input)."""
 import json
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -344,6 +345,31 @@ def test_a_simulator_error_ends_its_episode_as_a_failure(rm):
     assert done.tolist() == [False, True, True] and success.tolist() == [False, False, True]
     assert errors == {"100001": "MujocoException: unstable"}
     np.testing.assert_array_equal(obs[[0, 2]], 1.0)
+
+
+def test_a_killed_env_process_fails_its_episode_and_is_restarted(rm, lift_hdf5, monkeypatch):
+    """An env process killed mid-episode (as the out-of-memory killer does) ends that episode with an error that
+    suggests --num-envs; the other env goes on, and the restarted worker takes the next episode."""
+    # the workers are started by reference to the script's env_worker, so the script must be importable by name
+    monkeypatch.syspath_prepend(str(REPO))
+    monkeypatch.setitem(sys.modules, SCRIPT, rm)
+    with h5py.File(lift_hdf5, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+    envs = rm.RobosuiteVectorEnv(2, env_args, LIFT_KEYS)
+    try:
+        replies = envs.reset({0: 100000, 1: 100001}, set())
+        assert [r["error"] for r in replies.values()] == [None, None]
+        envs.procs[1].kill()
+        envs.procs[1].join()
+        action = np.array([-0.1, 0.0, 1.0, np.pi, 0.0, 0.0, -1.0])  # gripper down, above the table
+        replies = envs.step({0: action, 1: action}, set())
+        assert replies[0]["error"] is None and replies[0]["obs"].shape == (19,)
+        assert "the env process died" in replies[1]["error"] and "--num-envs" in replies[1]["error"]
+        assert envs.procs[1].is_alive()
+        replies = envs.reset({1: 100002}, set())
+        assert replies[1]["error"] is None and replies[1]["obs"].shape == (19,)
+    finally:
+        envs.close()
 
 
 # ------------------------------------------------------------------------------------------------------------ runs
