@@ -10,4 +10,4 @@ cd "$(dirname "$0")/.."
 exec python dit1dlnet_robomimic.py --exp-name dit1dlnet_robomimic_cpu \
   --d-model 128 --n-heads 4 --n-dit-blocks 2 --n-res-blocks 1 \
   --batch-size 64 --learning-rate 3e-4 --total-steps 10000 --eval-every 5000 --eval-episodes 50 --num-envs 10 \
-  --num-threads 1 --save-model "$@"
+  --num-threads 1 --save-model --keep-checkpoints "$@"

@@ -7,4 +7,4 @@ cd "$(dirname "$0")/.."
 exec python diffusion_policy_unet.py --exp-name diffusion_policy_unet_robomimic_cpu \
   --down-dims 32 64 128 --step-embed-dim 128 --obs-embed-dim 128 \
   --batch-size 64 --learning-rate 3e-4 --total-steps 10000 --eval-every 5000 --eval-episodes 50 --num-envs 10 \
-  --num-threads 1 --save-model "$@"
+  --num-threads 1 --save-model --keep-checkpoints "$@"

@@ -32,9 +32,10 @@ NET_TINY = {
 }
 
 
-def load_script(name: str):
-    """Import a top-level script as a module (its training loop sits behind `if __name__ == "__main__"`)."""
-    spec = importlib.util.spec_from_file_location(name, REPO / f"{name}.py")
+def load_script(name: str, path=None):
+    """Import a top-level script (or the file at `path`) as a module; its main code sits behind
+    `if __name__ == "__main__"`."""
+    spec = importlib.util.spec_from_file_location(name, path or REPO / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -46,6 +47,13 @@ def run_script(name: str, args: list, cwd, tiny: bool = True, timeout: int = 300
            *map(str, args)]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def only_run_dir(cwd) -> Path:
+    """The one run folder that a command made under cwd/runs."""
+    runs = sorted(Path(cwd, "runs").iterdir())
+    assert len(runs) == 1, runs
+    return runs[0]
 
 
 def assert_clean_error(proc: subprocess.CompletedProcess, *fragments: str):

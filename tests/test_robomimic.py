@@ -11,32 +11,34 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, run_script
+from conftest import NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, only_run_dir, run_script
 
 h5py = pytest.importorskip("h5py")
 pytest.importorskip("robosuite")
 
 SCRIPT = "dit1dlnet_robomimic"
+# Every script that takes the robomimic family: DiT1dLnet's own, and the two baselines behind --env-id.
+ROBOMIMIC_SCRIPTS = (SCRIPT, "diffusion_policy_unet", "diffusion_bc")
+NETWORK_NAME = {SCRIPT: "DiT1dLnet", "diffusion_policy_unet": "ConditionalUnet1D",
+                "diffusion_bc": "DiffusionBC (mlp-sieve)"}
 LIFT_KEYS = ["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
-# Tiny flags for every subprocess run: a tiny network (as for Push-T), 4 steps, 3 DDPM steps, one 10-step episode.
+# Tiny flags for every subprocess run: 4 steps, one 10-step episode, and each network as tiny as for Push-T, with
+# 3 DDPM steps (DiffusionBC's tiny flags set 5).
 TINY = ["--batch-size", "8", "--total-steps", "4", "--eval-every", "2", "--eval-episodes", "1", "--num-envs", "1",
-        "--max-episode-steps", "10", "--diffusion-steps", "3", "--num-threads", "1", "--log-every", "1",
-        *NET_TINY["dit1dlnet_pusht"]]
+        "--max-episode-steps", "10", "--num-threads", "1", "--log-every", "1"]
+TINY_NET = {SCRIPT: [*NET_TINY["dit1dlnet_pusht"], "--diffusion-steps", "3"],
+            "diffusion_policy_unet": [*NET_TINY["diffusion_policy_unet"], "--diffusion-steps", "3"],
+            "diffusion_bc": NET_TINY["diffusion_bc"]}
+each_script = pytest.mark.parametrize("script", ROBOMIMIC_SCRIPTS)
 
 
-def run(args: list, cwd, tiny: bool = True, **kwargs) -> subprocess.CompletedProcess:
-    return run_script(SCRIPT, [*(TINY if tiny else []), *args], cwd, tiny=False, **kwargs)
+def run(args: list, cwd, tiny: bool = True, script: str = SCRIPT, **kwargs) -> subprocess.CompletedProcess:
+    return run_script(script, [*((TINY + TINY_NET[script]) if tiny else []), *args], cwd, tiny=False, **kwargs)
 
 
 @pytest.fixture(scope="session")
 def rm():
     return load_script(SCRIPT)
-
-
-def only_run_dir(cwd) -> Path:
-    runs = sorted(Path(cwd, "runs").iterdir())
-    assert len(runs) == 1, runs
-    return runs[0]
 
 
 # ------------------------------------------------------------------------------------------------------- rotations
@@ -285,13 +287,14 @@ def test_missing_key_is_one_clean_error_line(lift_hdf5, tmp_path):
     assert_clean_error(run(["--dataset-path", bogus, "--env-id", "can-ph"], cwd=tmp_path), "bogus.hdf5", "HDF5")
 
 
-def test_no_dataset_anywhere_and_download_fails(tmp_path):
+@each_script
+def test_no_dataset_anywhere_and_download_fails(script, tmp_path):
     """A copy of the script with no data/ or ../shared/data beside it, and an unreachable download URL."""
     home = tmp_path / "project"
     home.mkdir()
-    shutil.copyfile(REPO / f"{SCRIPT}.py", home / f"{SCRIPT}.py")
-    proc = run_script(SCRIPT, [*TINY, "--env-id", "square-mh", "--dataset-url", "http://127.0.0.1:9/v1.5"],
-                      cwd=home, tiny=False, script_dir=home)
+    shutil.copyfile(REPO / f"{script}.py", home / f"{script}.py")
+    proc = run(["--env-id", "square-mh", "--dataset-url", "http://127.0.0.1:9/v1.5"], cwd=home, script=script,
+               script_dir=home)
     assert_clean_error(proc, "no robomimic dataset found", "data/robomimic/square/mh/low_dim_v15.hdf5",
                        "shared/data/robomimic/square/mh/low_dim_v15.hdf5",
                        "http://127.0.0.1:9/v1.5/square/mh/low_dim_v15.hdf5",
@@ -373,14 +376,15 @@ def test_a_killed_env_process_fails_its_episode_and_is_restarted(rm, lift_hdf5, 
 
 
 # ------------------------------------------------------------------------------------------------------------ runs
-def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, lift_hdf5, tmp_path):
-    flags = ["--dataset-path", lift_hdf5, "--seed", "5", "--save-model"]
-    proc = run(flags + ["--keep-checkpoints"], cwd=tmp_path)
+@each_script
+def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, lift_hdf5, tmp_path):
+    flags = ["--env-id", "lift-ph", "--dataset-path", lift_hdf5, "--seed", "5", "--save-model"]
+    proc = run(flags + ["--keep-checkpoints"], cwd=tmp_path, script=script)
     assert proc.returncode == 0, proc.stderr
-    assert "DiT1dLnet: " in proc.stdout and "(obs 2x19, action 10, horizon 16)" in proc.stdout
+    assert f"{NETWORK_NAME[script]}: " in proc.stdout and "(obs 2x19, action 10, " in proc.stdout
     assert "summary: LAST score=" in proc.stdout
     run_dir = only_run_dir(tmp_path)
-    assert run_dir.name.startswith(f"lift-ph__{SCRIPT}__5__")
+    assert run_dir.name.startswith(f"lift-ph__{script}__5__")
     report = json.loads((run_dir / "eval.json").read_text())
     assert [e["step"] for e in report["evaluations"]] == [2, 4]
     for evaluation in report["evaluations"]:
@@ -390,11 +394,17 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, lift_hdf5
     assert report["summary"]["last_step"] == 4
     final = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert final["step"] == 4 and final["env_args"]["env_name"] == "Lift"
+    assert final["args"]["max_episode_steps"] == 10 and final["args"]["num_envs"] == 1
     for key in ("model", "ema", "optimizer", "lr_scheduler", "step", "rng", "normalizer", "args", "env_args"):
         assert key in final
-    # the normalizer statistics in the checkpoint are those of the training frames, and rebuild the same scaling
+    # the normalizer statistics in the checkpoint are those of the training frames (10-dim policy actions), and
+    # rebuild the same scaling; DiffusionBC's windows hold the observations and then its one action
     data = rm.load_robomimic_hdf5(str(lift_hdf5), "lift-ph", LIFT_KEYS)
-    windows = rm.make_windows(data["episode_ends"], np.arange(2), 16, 1, 7)
+    saved_args = final["args"]
+    window = saved_args["horizon"] + (saved_args["obs_steps"] - 1 if script == "diffusion_bc" else 0)
+    windows = rm.make_windows(data["episode_ends"], np.arange(2), window, saved_args["obs_steps"] - 1,
+                              saved_args["action_steps"] - 1)
+    assert final["normalizer"]["action"]["low"].numel() == 10
     for key in ("obs", "action"):
         fitted = rm.Normalizer.fit(torch.as_tensor(data[key][np.unique(windows)]))
         saved = final["normalizer"][key]
@@ -406,7 +416,7 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, lift_hdf5
     # "interrupt" at step 2: resume from that checkpoint and finish the run
     middle = tmp_path / "interrupted_at_2.pt"
     shutil.copyfile(run_dir / "checkpoint_2.pt", middle)
-    proc = run(flags + ["--resume", middle], cwd=tmp_path)
+    proc = run(flags + ["--resume", middle], cwd=tmp_path, script=script)
     assert proc.returncode == 0, proc.stderr
     assert "resumed" in proc.stdout
     resumed = torch.load(run_dir / "checkpoint.pt", weights_only=False)
@@ -414,16 +424,21 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, lift_hdf5
     assert_same_weights(final, resumed)
     report = json.loads((run_dir / "eval.json").read_text())
     assert [e["step"] for e in report["evaluations"]] == [2, 4]
-    # eval-only needs no dataset: the env comes from the checkpoint's env_args; video when a renderer works
+    # the checkpoint names its benchmark: resuming it under another one is refused
+    proc = run(["--env-id", "can-ph", "--dataset-path", lift_hdf5, "--resume", middle], cwd=tmp_path, script=script)
+    assert_clean_error(proc, "--env-id lift-ph (you passed can-ph)")
+    # eval-only needs no dataset and no --env-id: the env comes from the checkpoint's env_args; video when a
+    # renderer works
     elsewhere = tmp_path / "no_data"
     elsewhere.mkdir()
     proc = run(["--eval-only", "--checkpoint", run_dir / "checkpoint.pt", "--dataset-path", "/nonexistent.hdf5",
                 "--eval-episodes", "1", "--num-envs", "1", "--max-episode-steps", "10", "--num-threads", "1",
-                "--capture-video", "--video-episodes", "1"], cwd=elsewhere, tiny=False)
+                "--capture-video", "--video-episodes", "1"], cwd=elsewhere, tiny=False, script=script)
     assert proc.returncode == 0, proc.stderr
     eval_dir = only_run_dir(elsewhere)
+    assert eval_dir.name.startswith(f"lift-ph__{script}__")
     evaluated = json.loads((eval_dir / "eval.json").read_text())
-    assert evaluated["evaluations"][0]["step"] == 4
+    assert evaluated["evaluations"][0]["step"] == 4 and evaluated["evaluations"][0]["errors"] == {}
     assert evaluated["evaluations"][0]["successes"] == report["evaluations"][-1]["successes"]
     videos = list((eval_dir / "videos").glob("*.mp4")) if (eval_dir / "videos").exists() else []
     assert [v.name for v in videos] == ["episode_100000.mp4"] or "no offscreen renderer works" in proc.stderr

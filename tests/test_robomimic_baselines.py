@@ -1,43 +1,23 @@
 """The robomimic family of the baselines (diffusion_policy_unet.py, diffusion_bc.py --env-id lift-ph ...): the
-defaults that depend on --env-id, that their robomimic code is the DiT1dLnet twin's, the Table 4 configuration, and
-subprocess runs on two generated Lift demos (train, save, resume, eval-only, a missing dataset)."""
+defaults that depend on --env-id, that their robomimic code is the DiT1dLnet twin's, and the Table 4 configuration.
+Their subprocess runs on generated Lift demos are in test_robomimic.py, with DiT1dLnet's."""
 import ast
-import json
-import shutil
-from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
-from conftest import NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, run_script
+from conftest import REPO, load_script
 
 pytest.importorskip("h5py")
 pytest.importorskip("robosuite")
 
 BASELINES = ("diffusion_policy_unet", "diffusion_bc")
 LIFT_KEYS = ["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
-# 4 steps, one 10-step episode; the UNet also at 3 DDPM steps (DiffusionBC's tiny flags already set 5).
-TINY = ["--batch-size", "8", "--total-steps", "4", "--eval-every", "2", "--eval-episodes", "1", "--num-envs", "1",
-        "--max-episode-steps", "10", "--num-threads", "1", "--log-every", "1"]
-TINY_NET = {"diffusion_policy_unet": [*NET_TINY["diffusion_policy_unet"], "--diffusion-steps", "3"],
-            "diffusion_bc": NET_TINY["diffusion_bc"]}
-NETWORK_NAME = {"diffusion_policy_unet": "ConditionalUnet1D", "diffusion_bc": "DiffusionBC (mlp-sieve)"}
 
 
 @pytest.fixture(scope="module")
 def scripts():
     return {name: load_script(name) for name in (*BASELINES, "dit1dlnet_robomimic")}
-
-
-def run(name: str, args: list, cwd, tiny: bool = True, **kwargs):
-    return run_script(name, [*((TINY + TINY_NET[name]) if tiny else []), *args], cwd, tiny=False, **kwargs)
-
-
-def only_run_dir(cwd) -> Path:
-    runs = sorted(Path(cwd, "runs").iterdir())
-    assert len(runs) == 1, runs
-    return runs[0]
 
 
 # -------------------------------------------------------------------------------------------------- configuration
@@ -124,11 +104,10 @@ def timeline(docstring: str) -> str:
 def test_table4_lift_ph_configuration_is_what_the_scripts_build(scripts, lift_hdf5):
     """benchmarks/model_size_latency.py's Lift-ph rows: the networks each script builds for --env-id lift-ph from a
     real Lift file (obs 19, action 10), with the same DDPM steps."""
-    bench = load_script_path(REPO / "benchmarks" / "model_size_latency.py")
+    bench = load_script("model_size_latency", REPO / "benchmarks" / "model_size_latency.py")
     config = bench.CONFIGS["lift-ph"]
     for method, per_config in bench.METHODS.items():
-        script = scripts[per_config["lift-ph"]] if per_config["lift-ph"] in scripts else load_script(
-            per_config["lift-ph"])
+        script = scripts[per_config["lift-ph"]]
         measured = bench.Method(method, script, "lift-ph", config, torch.device("cpu"))
         args = script.Args(env_id="lift-ph", dataset_path=str(lift_hdf5))
         script.check_args(args)
@@ -142,76 +121,3 @@ def test_table4_lift_ph_configuration_is_what_the_scripts_build(scripts, lift_hd
         assert measured.default_steps == args.diffusion_steps == 50, method
         assert (measured.horizon, measured.obs_steps, measured.batch_size) == (args.horizon, args.obs_steps,
                                                                                args.batch_size), method
-
-
-def load_script_path(path: Path):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-# ------------------------------------------------------------------------------------------------------------ runs
-@pytest.mark.parametrize("name", BASELINES)
-def test_train_save_resume_and_eval_only_on_lift(scripts, name, lift_hdf5, tmp_path):
-    script = scripts[name]
-    flags = ["--env-id", "lift-ph", "--dataset-path", lift_hdf5, "--seed", "5", "--save-model"]
-    proc = run(name, flags + ["--keep-checkpoints"], cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    assert f"{NETWORK_NAME[name]}: " in proc.stdout and "(obs 2x19, action 10, " in proc.stdout
-    run_dir = only_run_dir(tmp_path)
-    assert run_dir.name.startswith(f"lift-ph__{name}__5__")
-    report = json.loads((run_dir / "eval.json").read_text())
-    assert [e["step"] for e in report["evaluations"]] == [2, 4]
-    for evaluation in report["evaluations"]:
-        assert evaluation["seeds"] == [100000] and len(evaluation["successes"]) == 1
-        assert evaluation["success_rate"] == float(evaluation["successes"][0]) == evaluation["score"]
-        assert evaluation["errors"] == {}
-    final = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert final["step"] == 4 and final["env_args"]["env_name"] == "Lift"
-    assert final["args"]["max_episode_steps"] == 10 and final["args"]["num_envs"] == 1
-    # the normalizer in the checkpoint holds the statistics of the training frames, 10-dim policy actions
-    data = script.load_robomimic_hdf5(str(lift_hdf5), "lift-ph", LIFT_KEYS)
-    window = final["args"]["obs_steps"] - 1 + final["args"]["horizon"] if name == "diffusion_bc" else 16
-    windows = script.make_windows(data["episode_ends"], np.arange(2), window, 1, final["args"]["action_steps"] - 1)
-    for key in ("obs", "action"):
-        fitted = script.Normalizer.fit(torch.as_tensor(data[key][np.unique(windows)]))
-        assert torch.equal(final["normalizer"][key]["low"], fitted.low)
-        assert torch.equal(final["normalizer"][key]["high"], fitted.high)
-    assert final["normalizer"]["action"]["low"].numel() == 10
-    # resume from step 2: the same final weights as the uninterrupted run
-    middle = tmp_path / "interrupted_at_2.pt"
-    shutil.copyfile(run_dir / "checkpoint_2.pt", middle)
-    proc = run(name, flags + ["--resume", middle], cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    assert "resumed" in proc.stdout
-    assert_same_weights(final, torch.load(run_dir / "checkpoint.pt", weights_only=False))
-    # resuming with a different benchmark is refused: the checkpoint names its env
-    proc = run(name, ["--env-id", "can-ph", "--dataset-path", lift_hdf5, "--resume", middle], cwd=tmp_path)
-    assert_clean_error(proc, "--env-id lift-ph (you passed can-ph)")
-    # eval-only needs no dataset, and no --env-id: both come from the checkpoint
-    elsewhere = tmp_path / "no_data"
-    elsewhere.mkdir()
-    proc = run(name, ["--eval-only", "--checkpoint", run_dir / "checkpoint.pt", "--eval-episodes", "1",
-                      "--num-envs", "1", "--max-episode-steps", "10", "--num-threads", "1"], cwd=elsewhere, tiny=False)
-    assert proc.returncode == 0, proc.stderr
-    eval_dir = only_run_dir(elsewhere)
-    assert eval_dir.name.startswith(f"lift-ph__{name}__")
-    evaluated = json.loads((eval_dir / "eval.json").read_text())["evaluations"][0]
-    assert evaluated["step"] == 4 and evaluated["seeds"] == [100000] and evaluated["errors"] == {}
-    assert evaluated["successes"] == report["evaluations"][-1]["successes"]
-
-
-@pytest.mark.parametrize("name", BASELINES)
-def test_no_robomimic_dataset_names_the_generator(name, tmp_path):
-    home = tmp_path / "project"
-    home.mkdir()
-    shutil.copyfile(REPO / f"{name}.py", home / f"{name}.py")
-    proc = run_script(name, [*TINY, *TINY_NET[name], "--env-id", "can-ph", "--dataset-url", "http://127.0.0.1:9/v1.5"],
-                      cwd=home, tiny=False, script_dir=home)
-    assert_clean_error(proc, "no robomimic dataset found", "data/robomimic/can/ph/low_dim_v15.hdf5",
-                       "http://127.0.0.1:9/v1.5/can/ph/low_dim_v15.hdf5",
-                       "python scripts/generate_robomimic_demos.py --task can --quality ph --num-demos 200")
-    assert not (home / "runs").exists() and not (home / "data").exists()

@@ -9,17 +9,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import REPO, SCRIPTS, assert_clean_error, assert_same_weights, run_script
+from conftest import REPO, SCRIPTS, assert_clean_error, assert_same_weights, only_run_dir, run_script
 
 each_script = pytest.mark.parametrize("script", SCRIPTS)
 NETWORK_NAME = {"dit1dlnet_pusht": "DiT1dLnet", "diffusion_policy_unet": "ConditionalUnet1D",
                 "diffusion_bc": "DiffusionBC (mlp-sieve)"}
-
-
-def only_run_dir(cwd) -> Path:
-    runs = sorted(Path(cwd, "runs").iterdir())
-    assert len(runs) == 1, runs
-    return runs[0]
 
 
 def tensorboard_scalars(run_dir: Path, tag: str):
