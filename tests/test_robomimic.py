@@ -198,8 +198,8 @@ def _short_states(f):
     (_short_obs, ["'data/demo_1/obs/robot0_eef_pos'", "shape"]),
     (_nan_obs, ["'data/demo_0/obs/object'", "NaN"]),
     (lambda f: [f["data"].__delitem__(k) for k in list(f["data"]) if k.startswith("demo_")], ["demo_<i>"]),
-], ids=["no-actions", "delta-without-states", "states-rows", "no-obs-key", "no-env-args", "env-args-not-json", "other-env", "no-env-kwargs",
-        "actions-shape", "obs-rows", "nan", "no-demos"])
+], ids=["no-actions", "delta-without-states", "states-rows", "no-obs-key", "no-env-args", "env-args-not-json",
+        "other-env", "no-env-kwargs", "actions-shape", "obs-rows", "nan", "no-demos"])
 def test_malformed_file_names_the_problem(rm, lift_hdf5, tmp_path, damage, fragments):
     path = damaged_copy(lift_hdf5, tmp_path / "damaged.hdf5", damage)
     with pytest.raises(rm.UserError) as exc:

@@ -27,7 +27,8 @@ def test_defaults_follow_the_benchmark(scripts, name):
     unet = name == "diffusion_policy_unet"
     expected = {"pusht": (50, 300, script.PUSHT_URL, 5 if unet else 50),
                 "lift-ph": (10, 400, script.ROBOMIMIC_URL, 50), "can-mh": (10, 500, script.ROBOMIMIC_URL, 50),
-                "transport-ph": (10, 700, script.ROBOMIMIC_URL, 50), "tool_hang-ph": (10, 700, script.ROBOMIMIC_URL, 50)}
+                "transport-ph": (10, 700, script.ROBOMIMIC_URL, 50),
+                "tool_hang-ph": (10, 700, script.ROBOMIMIC_URL, 50)}
     for env_id, values in expected.items():
         args = script.Args(env_id=env_id)
         script.check_args(args)
