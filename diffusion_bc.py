@@ -1148,16 +1148,7 @@ def evaluate_robomimic(model, normalizer, diffusion, env_args, args, device, vid
     """Roll out the policy in robosuite for `args.eval_episodes` episodes, `args.num_envs` at a time, with receding
     horizon control.
 
-    Each replanning step feeds the last `obs_steps` observations and executes `action_steps` of the `horizon`
-    predicted actions; DiffusionBC's chunk starts at the newest observation:
-
-        time:        t-1   t    t+1
-        obs in:      o     o             obs_steps = 2 (o_{t-1}, o_t)
-        predicted:         a             horizon = 1 (a_t)
-        executed:          x             action_steps = 1 (a_t)
-
-    Then the newest 2 observations are fed again at time t+1. At the start of an episode the first observation is
-    repeated to fill the history, as the training windows repeat the first frame.
+    Replanning works as in `evaluate_pusht`, whose docstring draws the timeline.
 
     An episode succeeds, and ends, at the first step where the task is solved (`env._check_success()`, robosuite's
     sparse reward of 1); otherwise it ends at the step limit. A simulator error ends its episode as a failure, is

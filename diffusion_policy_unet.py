@@ -1163,16 +1163,7 @@ def evaluate_robomimic(model, normalizer, diffusion, env_args, args, device, vid
     """Roll out the policy in robosuite for `args.eval_episodes` episodes, `args.num_envs` at a time, with receding
     horizon control.
 
-    Each replanning step feeds the last `obs_steps` observations and executes `action_steps` of the `horizon`
-    predicted actions, starting with the one aligned to the newest observation (index obs_steps - 1):
-
-        time:        t-1   t    t+1  t+2  ...  t+7  t+8  ...  t+14
-        obs in:      o     o                                          obs_steps = 2 (o_{t-1}, o_t)
-        predicted:   a     a    a    a    ...  a    a    ...  a       horizon = 16 (a_{t-1} .. a_{t+14})
-        executed:          x    x    x    ...  x                      action_steps = 8 (a_t .. a_{t+7})
-
-    Then the newest 2 observations are fed again at time t+8. At the start of an episode the first observation is
-    repeated to fill the history, as the training windows repeat the first frame.
+    Replanning works as in `evaluate_pusht`, whose docstring draws the timeline.
 
     An episode succeeds, and ends, at the first step where the task is solved (`env._check_success()`, robosuite's
     sparse reward of 1); otherwise it ends at the step limit. A simulator error ends its episode as a failure, is

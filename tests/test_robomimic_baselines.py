@@ -87,13 +87,17 @@ def test_robomimic_code_is_the_dit1dlnet_twins(scripts, name):
     for new, old in RENAMED.items():
         assert body(ours[new]) == body(theirs[old]), new
     evaluation, twin_evaluation = body(ours["evaluate_robomimic"]), body(theirs["evaluate"])
+    # the baselines point to their Push-T evaluation's timeline instead of drawing it again
+    twin_evaluation = twin_evaluation.replace(timeline(twin_evaluation), POINTER)
     if name == "diffusion_bc":  # its one-step window starts at the newest observation, and it adds Diffusion-X
         evaluation = (evaluation.replace(", generator, args.extra_sample_steps)", ", generator)")
                       .replace("chunk[:, :args.action_steps]",
                                "chunk[:, args.obs_steps - 1:args.obs_steps - 1 + args.action_steps]"))
-        evaluation = evaluation.replace(timeline(evaluation), timeline(twin_evaluation))
     # after the docstring's first paragraph, which names the simulator
     assert evaluation[evaluation.index("\n\n"):] == twin_evaluation[twin_evaluation.index("\n\n"):]
+
+
+POINTER = "    Replanning works as in `evaluate_pusht`, whose docstring draws the timeline.\n"
 
 
 def timeline(docstring: str) -> str:
