@@ -205,7 +205,6 @@ def check_args(args: Args):
             raise UserError(f"{flag} {path} does not exist")
 
 
-
 def set_benchmark_defaults(args: Args):
     """Fill in, in place, the flags whose default depends on the benchmark: Push-T or a robomimic task."""
     pusht = args.env_id == "pusht"
@@ -215,6 +214,7 @@ def set_benchmark_defaults(args: Args):
         args.num_envs = 50 if pusht else 10
     if args.max_episode_steps is None:
         args.max_episode_steps = 300 if pusht else max_episode_steps_of(args)
+
 
 # ------------------------------------------------------------------------------------------------------ environment
 # Push-T (gym-pusht).
@@ -273,7 +273,6 @@ def set_pusht_state(env, state):
     env.block.angle = float(state[4])
     env.block.position = list(state[2:4])
     env.space.step(env.dt)
-
 
 
 # robomimic (robosuite). Its tasks (the part of --env-id before the dash): the robosuite env and its number of arms.
@@ -595,17 +594,24 @@ ROBOMIMIC_URL = "https://huggingface.co/datasets/robomimic/robomimic_datasets/re
 DATASET_RELPATH = "pusht/pusht_cchi_v7_replay.zarr"
 
 
+def data_roots() -> list:
+    """Where datasets are looked for, in order: data/ and ../shared/data/, beside the current directory and beside
+    this file."""
+    roots = []
+    for base in (Path.cwd(), Path(__file__).resolve().parent):
+        for root in (base / "data", base.parent / "shared" / "data"):
+            if root not in roots:
+                roots.append(root)
+    return roots
+
+
 def locate_pusht_dataset(args: Args) -> str:
     """--dataset-path, then data/pusht/..., then ../shared/data/pusht/..., then the official download."""
     if args.dataset_path is not None:
         if not os.path.exists(args.dataset_path):
             raise UserError(f"--dataset-path {args.dataset_path} does not exist")
         return args.dataset_path
-    roots = []
-    for base in (Path.cwd(), Path(__file__).resolve().parent):
-        for root in (base / "data", base.parent / "shared" / "data"):
-            if root not in roots:
-                roots.append(root)
+    roots = data_roots()
     for root in roots:
         if (root / DATASET_RELPATH).exists():
             return str(root / DATASET_RELPATH)
@@ -688,11 +694,7 @@ def locate_robomimic_dataset(args: Args) -> str:
             raise UserError(f"--dataset-path {args.dataset_path} does not exist")
         return args.dataset_path
     relpath = dataset_relpath(args.env_id)
-    roots = []
-    for base in (Path.cwd(), Path(__file__).resolve().parent):
-        for root in (base / "data", base.parent / "shared" / "data"):
-            if root not in roots:
-                roots.append(root)
+    roots = data_roots()
     for root in roots:
         if (root / relpath).exists():
             return str(root / relpath)

@@ -254,17 +254,24 @@ def set_pusht_state(env, state):
 DATASET_RELPATH = "pusht/pusht_cchi_v7_replay.zarr"
 
 
+def data_roots() -> list:
+    """Where datasets are looked for, in order: data/ and ../shared/data/, beside the current directory and beside
+    this file."""
+    roots = []
+    for base in (Path.cwd(), Path(__file__).resolve().parent):
+        for root in (base / "data", base.parent / "shared" / "data"):
+            if root not in roots:
+                roots.append(root)
+    return roots
+
+
 def locate_dataset(args: Args) -> str:
     """--dataset-path, then data/pusht/..., then ../shared/data/pusht/..., then the official download."""
     if args.dataset_path is not None:
         if not os.path.exists(args.dataset_path):
             raise UserError(f"--dataset-path {args.dataset_path} does not exist")
         return args.dataset_path
-    roots = []
-    for base in (Path.cwd(), Path(__file__).resolve().parent):
-        for root in (base / "data", base.parent / "shared" / "data"):
-            if root not in roots:
-                roots.append(root)
+    roots = data_roots()
     for root in roots:
         if (root / DATASET_RELPATH).exists():
             return str(root / DATASET_RELPATH)

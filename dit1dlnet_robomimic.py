@@ -524,6 +524,17 @@ class RobosuiteVectorEnv:
 
 
 # ------------------------------------------------------------------------------------------------------------- data
+def data_roots() -> list:
+    """Where datasets are looked for, in order: data/ and ../shared/data/, beside the current directory and beside
+    this file."""
+    roots = []
+    for base in (Path.cwd(), Path(__file__).resolve().parent):
+        for root in (base / "data", base.parent / "shared" / "data"):
+            if root not in roots:
+                roots.append(root)
+    return roots
+
+
 def dataset_relpath(env_id: str) -> str:
     task, quality = task_of(env_id)
     return f"robomimic/{task}/{quality}/low_dim_v15.hdf5"
@@ -536,11 +547,7 @@ def locate_dataset(args: Args) -> str:
             raise UserError(f"--dataset-path {args.dataset_path} does not exist")
         return args.dataset_path
     relpath = dataset_relpath(args.env_id)
-    roots = []
-    for base in (Path.cwd(), Path(__file__).resolve().parent):
-        for root in (base / "data", base.parent / "shared" / "data"):
-            if root not in roots:
-                roots.append(root)
+    roots = data_roots()
     for root in roots:
         if (root / relpath).exists():
             return str(root / relpath)

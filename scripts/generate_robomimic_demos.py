@@ -432,10 +432,8 @@ def low_dim(obs: dict, keys: List[str]) -> Dict[str, np.ndarray]:
 
 
 def delta_action(env, robot: int, a: np.ndarray) -> np.ndarray:
-    """Absolute world-frame command -> OSC_POSE delta action in the robot's base frame (see module docstring)."""
-    # After env.step, MuJoCo's site poses still describe the state before the last physics step. robosuite's
-    # controller sees fresh ones (env.step runs sim.forward before it sets the goal), and so must this.
-    env.sim.forward()
+    """Absolute world-frame command -> OSC_POSE delta action in the robot's base frame (see module docstring).
+    The sim must be forwarded to the current state first, as robosuite's controller is."""
     site = env.robots[robot].eef_site_id["right"]
     p = env.sim.data.site_xpos[site]
     r = env.sim.data.site_xmat[site].reshape(3, 3)
@@ -472,6 +470,9 @@ def rollout(env, task: Task, op: Operator, rng: np.random.Generator) -> Optional
         for i in range(len(arms)):
             a[i, :3] += noise[i, :3]
             a[i, 3:6] = (Rotation.from_rotvec(noise[i, 3:]) * Rotation.from_rotvec(a[i, 3:6])).as_rotvec()
+        # After env.step, MuJoCo's site poses still describe the state before the last physics step; robosuite's
+        # controller sees fresh ones (env.step runs sim.forward before it sets the goal), and so must delta_action.
+        env.sim.forward()
         ep["states"].append(env.sim.get_state().flatten())
         ep["obs"].append(low_dim(obs, keys))
         ep["actions_abs"].append(a.reshape(-1))

@@ -220,9 +220,8 @@ def test_delta_conversion_matches_robosuites_delta_controller(rm):
     for env_name, robots in (("Lift", "Panda"), ("TwoArmTransport", ["Panda", "Panda"])):
         kwargs = dict(robots=robots, has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
                       ignore_done=True)
-        delta_env = robosuite.make(env_name, **kwargs,
-                                   controller_configs=load_composite_controller_config(controller="BASIC",
-                                                                                        robot="Panda"))
+        delta_config = load_composite_controller_config(controller="BASIC", robot="Panda")  # robosuite's default
+        delta_env = robosuite.make(env_name, **kwargs, controller_configs=delta_config)
         abs_env = rm.make_env({"env_name": env_name, "type": 1, "env_kwargs": kwargs})
         abs_env.reset()
         rng = np.random.default_rng(0)

@@ -53,8 +53,8 @@ def test_defaults_follow_the_benchmark(scripts, name):
 SHARED = ("task_of", "max_episode_steps_of", "obs_keys_of", "obs_to_vector", "axis_angle_to_matrix",
           "matrix_to_axis_angle", "matrix_to_rotation_6d", "rotation_6d_to_matrix", "env_to_policy_action",
           "policy_to_env_action", "seed_env", "render_frame", "reset_to_demo", "RobosuiteVectorEnv",
-          "delta_to_absolute_actions", "dataset_relpath", "read_array", "select_episodes", "make_windows",
-          "Normalizer", "take_replies", "summarize")
+          "delta_to_absolute_actions", "data_roots", "dataset_relpath", "read_array", "select_episodes",
+          "make_windows", "Normalizer", "take_replies", "summarize")
 # ...and these, once the baselines' names for the twin's make_env, locate_dataset and download_dataset are mapped back
 RENAMED = {"make_robosuite_env": "make_env", "env_worker": "env_worker", "load_robomimic_hdf5": "load_robomimic_hdf5",
            "locate_robomimic_dataset": "locate_dataset", "download_robomimic_dataset": "download_dataset"}
