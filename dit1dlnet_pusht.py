@@ -121,6 +121,9 @@ class Args:
     """episodes per evaluation (the standard protocol: 50)"""
     eval_seed: int = 100_000
     """seed of the first evaluation episode; episode i uses eval_seed + i (disjoint from the demonstrations)"""
+    eval_states: Literal["dp", "gym", "single"] = "dp"
+    """initial states: dp = Diffusion Policy's test states for the seeds, gym = gym-pusht's reset(seed) draw, single =
+    one state (seed eval_seed's dp state) for every episode, as CleanDiffuser's evaluation does (see `initial_states`)"""
     num_envs: int = 50
     """evaluation envs stepped together, with one batched denoising call per replanning step"""
     max_episode_steps: int = 300
@@ -236,6 +239,40 @@ def make_env(max_episode_steps: int):
         return gym.make("gym_pusht/PushT-v0", obs_type="state", render_mode="rgb_array",
                         max_episode_steps=max_episode_steps, visualization_width=256, visualization_height=256)
     return thunk
+
+
+def dp_initial_state(seed: int) -> np.ndarray:
+    """Diffusion Policy's test state for `seed` (PushTEnv.reset): [agent x, agent y, block x, block y, block angle].
+
+    DP draws it with the legacy np.random.RandomState(seed); gym-pusht's reset(seed) draws from gymnasium's PCG64
+    generator instead, so the same seed gives another state there (`gym_initial_state`).
+    """
+    rs = np.random.RandomState(seed)
+    agent = [rs.randint(50, 450), rs.randint(50, 450)]
+    block = [rs.randint(100, 400), rs.randint(100, 400)]
+    return np.array(agent + block + [rs.randn() * 2 * np.pi - np.pi], dtype=np.float64)
+
+
+def gym_initial_state(seed: int) -> np.ndarray:
+    """The state gym-pusht's reset(seed=seed) draws (its `np_random`, gymnasium's seeding of PCG64)."""
+    rng, _ = gym.utils.seeding.np_random(seed)
+    agent = [rng.integers(50, 450), rng.integers(50, 450)]
+    block = [rng.integers(100, 400), rng.integers(100, 400)]
+    return np.array(agent + block + [rng.uniform(-np.pi, np.pi)], dtype=np.float64)
+
+
+def initial_states(args) -> np.ndarray:
+    """(eval_episodes, 5) initial states of the evaluation episodes, in episode order; episode i has seed eval_seed + i.
+
+    Every mode sets its state through gym-pusht's `reset_to_state`, which, like Diffusion Policy's test envs
+    (`legacy_test: True` in its pusht_lowdim task), sets the block's position before its angle. For "single", see
+    the `eval_states` flag: CleanDiffuser never reseeds its envs, so all its episodes start from one state.
+    """
+    seeds = range(args.eval_seed, args.eval_seed + args.eval_episodes)
+    if args.eval_states == "single":
+        return np.repeat(dp_initial_state(args.eval_seed)[None], args.eval_episodes, axis=0)
+    draw = dp_initial_state if args.eval_states == "dp" else gym_initial_state
+    return np.stack([draw(seed) for seed in seeds])
 
 
 def set_pusht_state(env, state):
@@ -631,20 +668,23 @@ def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str
     Then the newest 2 observations are fed again at time t+8. At the start of an episode the first observation is
     repeated to fill the history, as the training windows repeat the first frame.
 
-    Returns per-episode seeds, scores (max over the episode of clip(coverage / 0.95, 0, 1)) and successes
-    (coverage > 0.95 at some step), plus the mean inference time per batched chunk and per batch-1 chunk.
+    Returns the per-episode seeds, initial states, scores (max over the episode of clip(coverage / 0.95, 0, 1)) and
+    successes (coverage > 0.95 at some step), plus the mean inference time per batched chunk and per batch-1 chunk.
     """
     model.eval()
     generator = torch.Generator(device=device).manual_seed(args.eval_seed)  # eval never touches the training RNG
     num_envs = min(args.num_envs, args.eval_episodes)
     seeds = [args.eval_seed + i for i in range(args.eval_episodes)]
+    states = initial_states(args)  # (E, 5)
     scores, successes, chunk_ms = [], [], []
     envs = gym.vector.SyncVectorEnv([make_env(args.max_episode_steps) for _ in range(num_envs)])
     bar = tqdm(total=args.eval_episodes, desc=desc, leave=False)
     for first in range(0, args.eval_episodes, num_envs):
         round_seeds = seeds[first:first + num_envs]
         n = len(round_seeds)
-        state, _ = envs.reset(seed=round_seeds + [None] * (num_envs - n))
+        state, _ = envs.reset(seed=round_seeds + [None] * (num_envs - n))  # also clears the vector env's autoreset
+        for i in range(n):  # then each episode starts from its own initial state
+            state[i] = envs.envs[i].reset(options={"reset_to_state": states[first + i]})[0]
         obs = state_to_obs(state, args.obs_type)  # (N, Do)
         history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (N, To, Do)
         done = np.zeros(num_envs, dtype=bool)
@@ -692,7 +732,8 @@ def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str
         diffusion.sample(model, single, args.horizon, normalizer["action"].scale.numel(), generator).cpu()
         single_ms.append((time.perf_counter() - start) * 1000)
     model.train()
-    return {"seeds": seeds, "scores": scores, "successes": successes,
+    return {"eval_states": args.eval_states, "seeds": seeds, "initial_states": states.tolist(),
+            "scores": scores, "successes": successes,
             "score": float(np.mean(scores)), "success_rate": float(np.mean(successes)),
             "inference_ms_batch": float(np.median(chunk_ms)), "inference_ms_batch1": float(np.median(single_ms[1:]))}
 
