@@ -1,31 +1,25 @@
-"""DiffusionBC (Pearce et al., ICLR 2023, "Imitating human behaviour with diffusion models") in one file.
+"""DiffusionBC (Pearce et al., ICLR 2023, "Imitating human behaviour with diffusion models") on Push-T, in one file.
 
 A small denoiser predicts the DDPM noise of the next action from the last 2 observations. The default network is
 Pearce's "MLP sieve": separate embeddings of the observations, the diffusion step and the noisy action feed a fully
 connected net with residual skips that re-reads the raw step and noisy action after every hidden layer
 (`--network transformer` is Pearce's transformer over the same embeddings). Sampling runs all 50 DDPM steps, then
 "Diffusion-X": 8 extra denoising passes at the final noise level. Same data, evaluation, logging and checkpoints as
-dit1dlnet_pusht.py and dit1dlnet_robomimic.py; the network, its flags and the one-step action window differ.
+dit1dlnet_pusht.py; the network, its flags and the one-step action window differ.
 
-    python diffusion_bc.py --seed 0                      # the paper's recipe on Push-T (Table A1)
-    python diffusion_bc.py --env-id lift-ph --seed 0     # ... on robomimic Lift-ph
-    python diffusion_bc.py --help                        # every flag
+    python diffusion_bc.py --seed 0            # the paper's recipe (Table A1)
+    python diffusion_bc.py --help              # every flag
 
-Benchmarks behind --env-id: pusht (gym-pusht, Diffusion Policy's human demonstrations), and the robomimic tasks
-lift, can, square, transport (ph or mh) and tool_hang-ph: low-dim HDF5 files with absolute end-effector actions
-(`actions_abs`, e.g. from scripts/generate_robomimic_demos.py), evaluated in robosuite 1.5 on absolute world-frame
-pose control, as in dit1dlnet_robomimic.py.
+Data: the Diffusion Policy Push-T human demonstrations (pusht_cchi_v7_replay.zarr). Evaluation: gym-pusht. Push-T's
+action is the agent's absolute target position, for every method. The robomimic twin is diffusion_bc_robomimic.py.
 """
 
 # ---------------------------------------------------------------------------------------------------------- imports
 import copy
 import json
-import logging
 import math
-import multiprocessing as mp
 import os
 import random
-import re
 import shutil
 import sys
 import tempfile
@@ -38,7 +32,6 @@ from typing import Literal, Optional
 
 import gymnasium as gym
 import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
-import h5py
 import numpy as np
 import torch
 import torch.nn as nn
@@ -47,9 +40,6 @@ import tyro
 import zarr
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
-
-# robosuite itself is imported by `make_robosuite_env`, inside the evaluation worker processes: training and
-# Push-T never need it.
 
 
 # -------------------------------------------------------------------------------------------------------------- Args
@@ -76,21 +66,15 @@ class Args:
 
     # Algorithm specific arguments
     env_id: str = "pusht"
-    """the benchmark: pusht (gym-pusht), or a robomimic task-quality (robosuite): lift-ph, lift-mh, can-ph, can-mh,
-    square-ph, square-mh, transport-ph, transport-mh, tool_hang-ph"""
+    """the benchmark; this file implements Push-T (gym_pusht/PushT-v0)"""
     dataset_path: Optional[str] = None
-    """Push-T: pusht_cchi_v7_replay.zarr; robomimic: a low_dim_v15.hdf5 (default: data/..., ../shared/data/..., then
-    the official download)"""
-    dataset_url: Optional[str] = None
-    """where the official dataset is downloaded from when no local copy is found (default: Push-T's pusht.zip, or
-    the base URL of robomimic's v1.5 files)"""
+    """path of pusht_cchi_v7_replay.zarr (default: data/pusht/..., then ../shared/data/pusht/..., then download)"""
+    dataset_url: str = "https://diffusion-policy.cs.columbia.edu/data/training/pusht.zip"
+    """where the official dataset is downloaded from when no local copy is found"""
     obs_type: Literal["keypoints", "state"] = "keypoints"
-    """Push-T: keypoints = 9 block keypoints + agent xy (20 dims, Diffusion Policy low-dim); state = the 5-dim state"""
-    obs_keys: Optional[list[str]] = None
-    """robomimic: low-dim observation keys, concatenated in order (default: object, robot<r>_eef_pos, _eef_quat,
-    _gripper_qpos)"""
+    """keypoints: 9 block keypoints + agent xy (20 dims, Diffusion Policy low-dim); state: the 5-dim env state"""
     max_train_episodes: Optional[int] = None
-    """train on a seeded random subset of this many episodes (Diffusion Policy used 90 on Push-T); default: all"""
+    """train on a seeded random subset of this many episodes (Diffusion Policy used 90); default: all 206"""
     horizon: int = 1
     """number of predicted actions, starting at the newest observation (Table A1: 1)"""
     obs_steps: int = 2
@@ -124,7 +108,8 @@ class Args:
     lr_warmup_steps: int = 500
     """linear warm-up steps before the cosine decay (Diffusion Policy)"""
     ema_power: float = 0.75
-    """EMA warm-up power: decay = min(max_decay, 1 - step^-power) after step updates (Diffusion Policy's EMAModel)"""
+    """EMA warm-up power: decay = min(max_decay, 1 - (n - 1)^-power) at update n, 0 at the first two (Diffusion
+    Policy's EMAModel)"""
     ema_max_decay: float = 0.9999
     """EMA decay cap (Diffusion Policy's EMAModel)"""
     eval_every: int = 100_000
@@ -133,12 +118,13 @@ class Args:
     """episodes per evaluation (the standard protocol: 50)"""
     eval_seed: int = 100_000
     """seed of the first evaluation episode; episode i uses eval_seed + i (disjoint from the demonstrations)"""
-    num_envs: Optional[int] = None
-    """evaluation envs stepped together, with one batched denoising call per replanning step (default: Push-T 50
-    in this process; robomimic 10, each in its own robosuite process)"""
-    max_episode_steps: Optional[int] = None
-    """step limit of an evaluation episode (default, as Diffusion Policy: Push-T 300; robomimic 400 ph, 500 mh,
-    transport and tool_hang 700)"""
+    eval_states: Literal["dp", "gym", "single"] = "dp"
+    """initial states of the episodes: dp = Diffusion Policy's test states of their seeds; gym = gym-pusht's
+    reset(seed) draw; single = CleanDiffuser's one state for --seed, in every episode (see `initial_states`)"""
+    num_envs: int = 50
+    """evaluation envs stepped together, with one batched denoising call per replanning step"""
+    max_episode_steps: int = 300
+    """step limit of an evaluation episode (Diffusion Policy: 300)"""
     video_episodes: int = 3
     """with --capture-video, how many of the first evaluation episodes to record"""
     eval_only: bool = False
@@ -156,8 +142,8 @@ class Args:
 
 
 # Architecture flags: a checkpoint can only be resumed or evaluated by a network built from the same values.
-ARCH_KEYS = ("env_id", "obs_type", "obs_keys", "horizon", "obs_steps", "action_steps", "network", "embed_dim",
-             "hidden_dim", "trans_dim", "n_heads", "n_layers", "diffusion_steps", "extra_sample_steps")
+ARCH_KEYS = ("obs_type", "horizon", "obs_steps", "action_steps", "network", "embed_dim", "hidden_dim",
+             "trans_dim", "n_heads", "n_layers", "diffusion_steps", "extra_sample_steps")
 
 
 class UserError(Exception):
@@ -171,14 +157,8 @@ def fail(message: str):
 
 def check_args(args: Args):
     """Reject flag combinations that cannot work, before any work starts."""
-    if args.env_id not in ("pusht",) + ENV_IDS:
-        raise UserError(f"--env-id {args.env_id} is not supported by this file; use pusht or one of "
-                        f"{', '.join(ENV_IDS)}")
-    if args.obs_keys is not None and (args.env_id == "pusht" or len(args.obs_keys) == 0):
-        raise UserError("--obs-keys needs at least one key, and only robomimic tasks have keys; leave it out for "
-                        "the default low-dim keys")
-    if args.max_episode_steps is not None and args.max_episode_steps < 1:
-        raise UserError("--max-episode-steps must be at least 1")
+    if args.env_id != "pusht":
+        raise UserError(f"--env-id {args.env_id} is not supported by this file; use --env-id pusht")
     if args.obs_steps < 1 or args.action_steps < 1 or args.horizon < 1:
         raise UserError("--horizon, --obs-steps and --action-steps must all be at least 1")
     if args.action_steps > args.horizon:
@@ -194,7 +174,7 @@ def check_args(args: Args):
         raise UserError("--diffusion-steps must be at least 1")
     if args.batch_size < 1 or args.total_steps < 1 or args.eval_every < 1:
         raise UserError("--batch-size, --total-steps and --eval-every must be at least 1")
-    if args.eval_episodes < 1 or (args.num_envs is not None and args.num_envs < 1):
+    if args.eval_episodes < 1 or args.num_envs < 1:
         raise UserError("--eval-episodes and --num-envs must be at least 1")
     if args.eval_only and args.checkpoint is None:
         raise UserError("--eval-only needs --checkpoint PATH")
@@ -205,19 +185,7 @@ def check_args(args: Args):
             raise UserError(f"{flag} {path} does not exist")
 
 
-def set_benchmark_defaults(args: Args):
-    """Fill in, in place, the flags whose default depends on the benchmark: Push-T or a robomimic task."""
-    pusht = args.env_id == "pusht"
-    if args.dataset_url is None:
-        args.dataset_url = PUSHT_URL if pusht else ROBOMIMIC_URL
-    if args.num_envs is None:
-        args.num_envs = 50 if pusht else 10
-    if args.max_episode_steps is None:
-        args.max_episode_steps = 300 if pusht else max_episode_steps_of(args)
-
-
 # ------------------------------------------------------------------------------------------------------ environment
-# Push-T (gym-pusht).
 # The dataset's 9 keypoints are fixed points of the T block, in the block's frame (pixels), moved rigidly by the block
 # pose. These values are the median of R(-angle) (keypoint - position) over the 25,650 dataset frames; the unit test
 # `test_keypoints_match_dataset` re-derives them.
@@ -247,20 +215,60 @@ def state_to_obs(state: np.ndarray, obs_type: str) -> np.ndarray:
     return np.concatenate([keypoints, state[:, :2]], axis=-1).astype(np.float32)  # (N, 20)
 
 
-def dims_of(data: Optional[dict], ckpt: Optional[dict]) -> tuple:
-    """(obs_dim, action_dim) of the policy (Push-T's action is the agent's absolute target
-    position in pixels): from the dataset, or from the checkpoint's normalizer without one."""
-    if data is not None:
-        return data["obs"].shape[1], data["action"].shape[1]
-    return ckpt["normalizer"]["obs"]["low"].numel(), ckpt["normalizer"]["action"]["low"].numel()
+def dims_of(args) -> tuple:
+    """(obs_dim, action_dim) of the policy; the action is the agent's absolute target position in pixels."""
+    return (20 if args.obs_type == "keypoints" else 5), 2
 
 
-def make_pusht_env(max_episode_steps: int):
+def make_env(max_episode_steps: int):
     def thunk():
         # obs_type="state" gives the exact simulator pose; `state_to_obs` turns it into the policy's observation.
         return gym.make("gym_pusht/PushT-v0", obs_type="state", render_mode="rgb_array",
                         max_episode_steps=max_episode_steps, visualization_width=256, visualization_height=256)
     return thunk
+
+
+def dp_initial_state(seed: int) -> np.ndarray:
+    """Diffusion Policy's test state for `seed` (PushTEnv.reset): [agent x, agent y, block x, block y, block angle].
+
+    DP draws it with the legacy np.random.RandomState(seed); gym-pusht's reset(seed) draws from gymnasium's PCG64
+    generator instead, so the same seed gives another state there (`gym_initial_state`).
+    """
+    rs = np.random.RandomState(seed)
+    agent = [rs.randint(50, 450), rs.randint(50, 450)]
+    block = [rs.randint(100, 400), rs.randint(100, 400)]
+    return np.array(agent + block + [rs.randn() * 2 * np.pi - np.pi], dtype=np.float64)
+
+
+def gym_initial_state(seed: int) -> np.ndarray:
+    """The state gym-pusht's reset(seed=seed) draws (its `np_random`, gymnasium's seeding of PCG64)."""
+    rng, _ = gym.utils.seeding.np_random(seed)
+    agent = [rng.integers(50, 450), rng.integers(50, 450)]
+    block = [rng.integers(100, 400), rng.integers(100, 400)]
+    return np.array(agent + block + [rng.uniform(-np.pi, np.pi)], dtype=np.float64)
+
+
+def cleandiffuser_initial_state(seed: int) -> np.ndarray:
+    """The one state CleanDiffuser's Push-T pipelines (pipelines/dp_pusht.py) evaluate from, for training seed `seed`.
+
+    It seeds numpy's global RNG with the training seed, then builds one env, which draws its own seed once,
+    np.random.randint(0, 25536), and is never reseeded: every reset, in every episode of every evaluation, replays
+    Diffusion Policy's draw for that env seed (seed 0: env seed 2732, state [297, 62, 165, 331, 6.146]).
+    """
+    return dp_initial_state(np.random.RandomState(seed).randint(0, 25536))
+
+
+def initial_states(args) -> np.ndarray:
+    """(eval_episodes, 5) initial states of the evaluation episodes, in episode order; episode i has seed eval_seed + i.
+
+    "dp" and "gym" set their state through gym-pusht's `reset_to_state`, which, like Diffusion Policy's test envs
+    (`legacy_test: True` in its pusht_lowdim task), sets the block's position before its angle. "single" is
+    CleanDiffuser's protocol: one state for all episodes, set with the angle first (its env has legacy=False).
+    """
+    if args.eval_states == "single":
+        return np.repeat(cleandiffuser_initial_state(args.seed)[None], args.eval_episodes, axis=0)
+    draw = dp_initial_state if args.eval_states == "dp" else gym_initial_state
+    return np.stack([draw(seed) for seed in range(args.eval_seed, args.eval_seed + args.eval_episodes)])
 
 
 def set_pusht_state(env, state):
@@ -275,322 +283,7 @@ def set_pusht_state(env, state):
     env.space.step(env.dt)
 
 
-# robomimic (robosuite). Its tasks (the part of --env-id before the dash): the robosuite env and its number of arms.
-TASKS = {"lift": ("Lift", 1), "can": ("PickPlaceCan", 1), "square": ("NutAssemblySquare", 1),
-         "transport": ("TwoArmTransport", 2), "tool_hang": ("ToolHang", 1)}
-ENV_IDS = ("lift-ph", "lift-mh", "can-ph", "can-mh", "square-ph", "square-mh", "transport-ph", "transport-mh",
-           "tool_hang-ph")  # task-quality: proficient-human (ph) or multi-human (mh) demonstrations
-POLICY_ARM_DIM, ENV_ARM_DIM = 10, 7  # per arm: [pos 3, rotation 6D, gripper 1] and [pos 3, axis-angle 3, gripper 1]
-
-
-def task_of(env_id: str) -> tuple:
-    """'tool_hang-ph' -> ('tool_hang', 'ph')."""
-    task, quality = env_id.rsplit("-", 1)
-    return task, quality
-
-
-def max_episode_steps_of(args) -> int:
-    """Evaluation step limit at 20 Hz (Diffusion Policy's robomimic configs): lift, can and square get 400 steps
-    with ph demos and 500 with the slower mh ones; transport and tool_hang get 700."""
-    if args.max_episode_steps is not None:
-        return args.max_episode_steps
-    task, quality = task_of(args.env_id)
-    return 700 if task in ("transport", "tool_hang") else {"ph": 400, "mh": 500}[quality]
-
-
-def obs_keys_of(args) -> list:
-    """--obs-keys, or robomimic's low-dim default: the object state, then per arm eef position, eef quaternion and
-    the gripper's finger positions (19 dims on Lift)."""
-    if args.obs_keys:
-        return list(args.obs_keys)
-    keys = ["object"]
-    for arm in range(TASKS[task_of(args.env_id)[0]][1]):
-        keys += [f"robot{arm}_eef_pos", f"robot{arm}_eef_quat", f"robot{arm}_gripper_qpos"]
-    return keys
-
-
-def obs_to_vector(obs: dict, obs_keys: list) -> np.ndarray:
-    """robosuite observation dict -> (Do,) policy observation, the keys concatenated in order. robomimic's `object`
-    is robosuite's `object-state`; every other key has the same name in both."""
-    return np.concatenate([np.asarray(obs["object-state" if key == "object" else key], dtype=np.float64).ravel()
-                           for key in obs_keys]).astype(np.float32)
-
-
-# Rotations. Actions rotate the grip site in the world frame. The policy predicts the 6D representation of Zhou et
-# al. (CVPR 2019), the first two columns of the rotation matrix: unlike axis-angle, which jumps where the angle
-# wraps at pi (and a gripper pointing down sits right there, at about 3 rad), it is continuous.
-def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
-    """(..., 3) axis * angle -> (..., 3, 3), by Rodrigues' formula R = I + a [r]x + b [r]x^2 with
-    a = sin(t)/t and b = (1 - cos t)/t^2 = sinc^2(t/2) / 2, which stay finite as t -> 0."""
-    theta = np.linalg.norm(rotvec, axis=-1)[..., None, None]  # (..., 1, 1)
-    x, y, z = rotvec[..., 0], rotvec[..., 1], rotvec[..., 2]
-    zero = np.zeros_like(x)
-    skew = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(*rotvec.shape[:-1], 3, 3)
-    a = np.sinc(theta / np.pi)  # np.sinc(u) = sin(pi u) / (pi u)
-    b = 0.5 * np.sinc(theta / (2 * np.pi)) ** 2
-    return np.eye(3) + a * skew + b * (skew @ skew)
-
-
-def matrix_to_axis_angle(matrix: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 3) with angle in [0, pi], through a unit quaternion (w, x, y, z), which stays accurate
-    near angle 0 and angle pi where reading the angle off the trace does not."""
-    m = matrix
-    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
-    # Four candidate quaternions, each accurate when its own component is large (Shepperd's method).
-    q_abs = np.sqrt(np.maximum(0.0, np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22,
-                                              1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1)))  # (..., 4)
-    candidates = np.stack([
-        np.stack([q_abs[..., 0] ** 2, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
-                  m[..., 1, 0] - m[..., 0, 1]], axis=-1),
-        np.stack([m[..., 2, 1] - m[..., 1, 2], q_abs[..., 1] ** 2, m[..., 1, 0] + m[..., 0, 1],
-                  m[..., 0, 2] + m[..., 2, 0]], axis=-1),
-        np.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] + m[..., 0, 1], q_abs[..., 2] ** 2,
-                  m[..., 2, 1] + m[..., 1, 2]], axis=-1),
-        np.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] + m[..., 1, 2],
-                  q_abs[..., 3] ** 2], axis=-1),
-    ], axis=-2) / (2 * np.maximum(q_abs, 0.1))[..., None]  # (..., 4, 4); the floor only guards unused rows
-    best = np.argmax(q_abs, axis=-1)[..., None, None]
-    quat = np.take_along_axis(candidates, np.broadcast_to(best, (*best.shape[:-2], 1, 4)), axis=-2)[..., 0, :]
-    quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
-    quat = np.where(quat[..., :1] < 0, -quat, quat)  # w >= 0: the angle is in [0, pi]
-    w, v = quat[..., :1], quat[..., 1:]
-    sin_half = np.linalg.norm(v, axis=-1, keepdims=True)
-    angle = 2 * np.arctan2(sin_half, w)  # (..., 1)
-    # angle / sin(angle / 2) -> 2 / w as the angle -> 0
-    scale = np.where(sin_half > 1e-8, angle / np.maximum(sin_half, 1e-12), 2.0 / np.maximum(w, 1e-12))
-    return v * scale
-
-
-def matrix_to_rotation_6d(matrix: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 6): the first column, then the second."""
-    return np.concatenate([matrix[..., :, 0], matrix[..., :, 1]], axis=-1)
-
-
-def rotation_6d_to_matrix(rot6d: np.ndarray) -> np.ndarray:
-    """(..., 6) -> (..., 3, 3) by Gram-Schmidt, so any predicted 6 numbers give a rotation (Zhou et al.)."""
-    a1, a2 = rot6d[..., :3], rot6d[..., 3:]
-    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-8)
-    a2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
-    b2 = a2 / np.maximum(np.linalg.norm(a2, axis=-1, keepdims=True), 1e-8)
-    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)  # columns b1, b2, b3
-
-
-def env_to_policy_action(action: np.ndarray) -> np.ndarray:
-    """(N, 7R) absolute env actions [pos, axis-angle, gripper] per arm -> (N, 10R) [pos, rotation 6D, gripper]."""
-    arms = action.reshape(len(action), -1, ENV_ARM_DIM)  # (N, R, 7)
-    rot6d = matrix_to_rotation_6d(axis_angle_to_matrix(arms[..., 3:6]))  # (N, R, 6)
-    return np.concatenate([arms[..., :3], rot6d, arms[..., 6:]], axis=-1).reshape(len(action), -1)
-
-
-def policy_to_env_action(action: np.ndarray) -> np.ndarray:
-    """(..., 10R) policy actions -> (..., 7R) absolute world-frame env actions, the inverse of env_to_policy_action."""
-    arms = action.reshape(*action.shape[:-1], -1, POLICY_ARM_DIM)  # (..., R, 10)
-    rotvec = matrix_to_axis_angle(rotation_6d_to_matrix(arms[..., 3:9]))  # (..., R, 3)
-    return np.concatenate([arms[..., :3], rotvec, arms[..., 9:]], axis=-1).reshape(*action.shape[:-1], -1)
-
-
-def make_robosuite_env(env_args: dict, render: bool = False):
-    """The robosuite env of a dataset's env_args, with every arm on absolute world-frame pose control.
-
-    An action is [x, y, z, axis-angle (3), gripper] per arm: the pose the controller drives the grip site to. Its
-    orientation observation is `robot0_eef_quat_site`, turned about 90 degrees about z from `robot0_eef_quat`; the
-    dataset's actions_abs are in the controller's frame, so they convert consistently, and only the observation
-    keys come from obs. The episode length is our own step limit (ignore_done).
-    """
-    logger = logging.getLogger("robosuite_logs")
-    logger.disabled = True  # robosuite's import warns about optional extras (private macros, robosuite_models, mink)
-    import robosuite
-    from robosuite.controllers import load_composite_controller_config
-    logger.disabled = False
-    logger.setLevel(logging.WARNING)  # and its controller loader logs every config file it reads at INFO level
-    robots = env_args["env_kwargs"].get("robots", "Panda")
-    cfg = load_composite_controller_config(controller="BASIC", robot=robots if isinstance(robots, str) else robots[0])
-    cfg["body_parts"]["right"]["input_type"] = "absolute"
-    cfg["body_parts"]["right"]["input_ref_frame"] = "world"  # the default, the robot's base, misplaces world targets
-    cfg["body_parts"] = {"right": cfg["body_parts"]["right"]}  # a Panda has one arm; robosuite warns of the others
-    kwargs = {**env_args["env_kwargs"], "controller_configs": cfg, "has_renderer": False,
-              "has_offscreen_renderer": render, "use_camera_obs": False, "use_object_obs": True,
-              "reward_shaping": False, "ignore_done": True}
-    return robosuite.make(env_args["env_name"], **kwargs)
-
-
-def seed_env(env, seed: int):
-    """Reseed robosuite's own generator in place (the object placement samplers keep a reference to it), so that
-    the next reset draws the object placement and the initial joint noise of episode `seed`."""
-    env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
-
-
-def render_frame(env, size: int = 256) -> np.ndarray:
-    camera = "agentview" if "agentview" in env.sim.model.camera_names else env.sim.model.camera_names[0]
-    return env.sim.render(camera_name=camera, width=size, height=size)[::-1].copy()  # MuJoCo images are bottom-up
-
-
-def reset_to_demo(env, model_file: str, state: np.ndarray):
-    """Put a robosuite env in a recorded state exactly: its model (object sizes and colors), then the sim state.
-
-    The OSC nullspace target, the joint configuration at reset, is not part of the sim state; without resetting it
-    to the recorded joints, replays drift by about 1e-2.
-    """
-    env.reset()
-    env.reset_from_xml_string(model_file)
-    env.sim.reset()
-    env.sim.set_state_from_flattened(state)
-    env.sim.forward()
-    for robot in env.robots:
-        for arm in robot.arms:
-            controller = robot.part_controllers[arm]
-            controller.update_initial_joints(env.sim.data.qpos[controller.qpos_index])
-
-
-# robosuite OSC_POSE's default output_max, with which robomimic's datasets were recorded: a delta action of 1 moves
-# the target by 5 cm, or turns it by 0.5 rad.
-DELTA_POS_SCALE, DELTA_ROT_SCALE = 0.05, 0.5
-
-
-def delta_to_absolute_actions(env, states: np.ndarray, deltas: np.ndarray) -> np.ndarray:
-    """(T, 7R) robomimic delta actions -> (T, 7R) absolute world-frame [pos, axis-angle, gripper] per arm.
-
-    robomimic's actions drive robosuite's default controller: OSC_POSE with input_type "delta" in the robot's base
-    frame B, relative to the achieved grip-site pose (p, R) of that step. Its target is p + B (0.05 clip(d_pos))
-    and Rot(B 0.5 clip(d_rot)) R, so putting the simulator in each recorded state gives the absolute action (as
-    Diffusion Policy converts robomimic's data). The gripper command is the same in both.
-    """
-    absolute = np.array(deltas, dtype=np.float64)
-    for t, state in enumerate(states):
-        env.sim.set_state_from_flattened(state)
-        env.sim.forward()
-        for r, robot in enumerate(env.robots):
-            delta = np.clip(deltas[t, ENV_ARM_DIM * r:ENV_ARM_DIM * r + 6], -1, 1)
-            site = robot.eef_site_id["right"]
-            pos, rot = env.sim.data.site_xpos[site], env.sim.data.site_xmat[site].reshape(3, 3)
-            base = env.sim.data.body_xmat[env.sim.model.body_name2id(robot.robot_model.root_body)].reshape(3, 3)
-            absolute[t, ENV_ARM_DIM * r:ENV_ARM_DIM * r + 3] = pos + base @ (delta[:3] * DELTA_POS_SCALE)
-            target = axis_angle_to_matrix(base @ (delta[3:] * DELTA_ROT_SCALE)) @ rot
-            absolute[t, ENV_ARM_DIM * r + 3:ENV_ARM_DIM * r + 6] = matrix_to_axis_angle(target)
-    return absolute
-
-
-def env_worker(pipe, env_args: dict, obs_keys: list, render: bool):
-    """One robosuite env in its own process, driven through a pipe.
-
-    Commands: ("reset", (seed, record)), ("step", (action (7R,), record)), ("close", None). Each reply is a dict with
-    the observation, whether the task is solved, a frame when recording, and the error of a command that raised: a
-    simulator error is reported, never raised, and the env is rebuilt at the next reset. `render_error` says, at
-    the first reset, why no offscreen renderer could be made.
-    """
-    env = None
-    while True:
-        command, value = pipe.recv()
-        if command == "close":
-            break
-        reply = {"obs": None, "success": False, "frame": None, "error": None, "render_error": None}
-        try:
-            if command == "reset":
-                seed, record = value
-                if env is None:
-                    if render:
-                        try:
-                            env = make_robosuite_env(env_args, render=True)
-                            env.reset()
-                            render_frame(env)
-                        except Exception as exc:  # no EGL/OSMesa: go on without video
-                            render, env = False, None
-                            reply["render_error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
-                    if env is None:
-                        env = make_robosuite_env(env_args)
-                seed_env(env, seed)
-                obs = env.reset()
-            else:
-                action, record = value
-                obs, _, _, _ = env.step(action)
-                reply["success"] = bool(env._check_success())
-            reply["obs"] = obs_to_vector(obs, obs_keys)
-            if record and render:
-                reply["frame"] = render_frame(env)
-        except Exception as exc:
-            reply["error"] = f"{type(exc).__name__}: {exc}".splitlines()[0] if str(exc) else type(exc).__name__
-            env = None  # rebuilt at the next reset
-        pipe.send(reply)
-
-
-class RobosuiteVectorEnv:
-    """`num_envs` robosuite envs, each in its own subprocess (MuJoCo steps in parallel), stepped through pipes.
-
-    Only the envs named in a call are stepped, so finished episodes cost nothing. A worker that dies is restarted
-    and its episode reported as an error. Each worker holds about 0.8 GB (robosuite 1.5's Lift, measured), so the
-    envs warn once when the machine has less memory available than they need.
-    """
-    GB_PER_ENV = 0.8
-
-    def __init__(self, num_envs: int, env_args: dict, obs_keys: list, num_render: int = 0):
-        try:  # Linux; elsewhere no warning
-            with open("/proc/meminfo") as f:
-                available = next(int(line.split()[1]) for line in f if line.startswith("MemAvailable")) / 2 ** 20
-        except (OSError, StopIteration, ValueError):
-            available = None
-        if available is not None and num_envs * self.GB_PER_ENV > available:
-            tqdm.write(f"warning: {num_envs} robosuite env processes need about {num_envs * self.GB_PER_ENV:.0f} GB "
-                       f"and {available:.1f} GB is available; if env processes get killed (each kill fails its "
-                       f"episode), lower --num-envs")
-        # forkserver: workers fork from a clean server process, not from this one with its torch and logging threads
-        self.context = mp.get_context("forkserver")
-        self.env_args, self.obs_keys, self.num_render = env_args, obs_keys, num_render
-        self.pipes, self.procs = [None] * num_envs, [None] * num_envs
-        for i in range(num_envs):
-            self._start(i)
-
-    def _start(self, i: int):
-        parent, child = self.context.Pipe()
-        proc = self.context.Process(target=env_worker, args=(child, self.env_args, self.obs_keys,
-                                                             i < self.num_render), daemon=True)
-        proc.start()
-        child.close()
-        self.pipes[i], self.procs[i] = parent, proc
-
-    def _call(self, commands: dict) -> dict:
-        """{env index: (command, value)} -> {env index: reply}, all envs working at once."""
-        failed = {}  # env index -> the exception that showed its process is gone
-        for i, command in commands.items():
-            try:
-                self.pipes[i].send(command)
-            except (BrokenPipeError, ConnectionError, EOFError) as exc:
-                failed[i] = type(exc).__name__
-        replies = {}
-        for i in commands:
-            if i not in failed:
-                try:
-                    replies[i] = self.pipes[i].recv()
-                    continue
-                except (BrokenPipeError, ConnectionError, EOFError) as exc:
-                    failed[i] = type(exc).__name__
-            replies[i] = {"obs": None, "success": False, "frame": None, "render_error": None,
-                          "error": f"the env process died ({failed[i]}); if the machine ran out of memory, "
-                                   f"lower --num-envs"}
-            self.procs[i].kill()
-            self._start(i)
-        return replies
-
-    def reset(self, seeds: dict, record: set) -> dict:
-        return self._call({i: ("reset", (seed, i in record)) for i, seed in seeds.items()})
-
-    def step(self, actions: dict, record: set) -> dict:
-        return self._call({i: ("step", (action, i in record)) for i, action in actions.items()})
-
-    def close(self):
-        for pipe, proc in zip(self.pipes, self.procs):
-            try:
-                pipe.send(("close", None))
-            except (BrokenPipeError, ConnectionError):
-                pass
-            proc.join(timeout=10)
-            if proc.is_alive():
-                proc.kill()
-            pipe.close()
-
-
 # ------------------------------------------------------------------------------------------------------------- data
-PUSHT_URL = "https://diffusion-policy.cs.columbia.edu/data/training/pusht.zip"
-ROBOMIMIC_URL = "https://huggingface.co/datasets/robomimic/robomimic_datasets/resolve/main/v1.5"
 DATASET_RELPATH = "pusht/pusht_cchi_v7_replay.zarr"
 
 
@@ -605,7 +298,7 @@ def data_roots() -> list:
     return roots
 
 
-def locate_pusht_dataset(args: Args) -> str:
+def locate_dataset(args: Args) -> str:
     """--dataset-path, then data/pusht/..., then ../shared/data/pusht/..., then the official download."""
     if args.dataset_path is not None:
         if not os.path.exists(args.dataset_path):
@@ -617,7 +310,7 @@ def locate_pusht_dataset(args: Args) -> str:
             return str(root / DATASET_RELPATH)
     target_root = Path(__file__).resolve().parent / "data"
     try:
-        download_pusht_dataset(args.dataset_url, target_root)
+        download_dataset(args.dataset_url, target_root)
     except Exception as exc:  # any network or archive failure ends in the same clear message
         tried = ", ".join(str(root / DATASET_RELPATH) for root in roots)
         raise UserError(f"no Push-T dataset found (tried {tried}) and downloading {args.dataset_url} failed "
@@ -625,7 +318,7 @@ def locate_pusht_dataset(args: Args) -> str:
     return str(target_root / DATASET_RELPATH)
 
 
-def download_pusht_dataset(url: str, target_root: Path):
+def download_dataset(url: str, target_root: Path):
     """Download pusht.zip with a progress bar and unpack it into target_root (it holds pusht/*.zarr)."""
     with tempfile.TemporaryDirectory() as tmp:
         archive = os.path.join(tmp, "pusht.zip")
@@ -682,156 +375,11 @@ def load_pusht_zarr(path: str) -> dict:
     return arrays
 
 
-def dataset_relpath(env_id: str) -> str:
-    task, quality = task_of(env_id)
-    return f"robomimic/{task}/{quality}/low_dim_v15.hdf5"
-
-
-def locate_robomimic_dataset(args: Args) -> str:
-    """--dataset-path, then data/robomimic/..., then ../shared/data/robomimic/..., then the official download."""
-    if args.dataset_path is not None:
-        if not os.path.exists(args.dataset_path):
-            raise UserError(f"--dataset-path {args.dataset_path} does not exist")
-        return args.dataset_path
-    relpath = dataset_relpath(args.env_id)
-    roots = data_roots()
-    for root in roots:
-        if (root / relpath).exists():
-            return str(root / relpath)
-    target = Path(__file__).resolve().parent / "data" / relpath
-    url = f"{args.dataset_url.rstrip('/')}/{relpath.split('/', 1)[1]}"
-    try:
-        download_robomimic_dataset(url, target)
-    except Exception as exc:  # any network or file failure ends in the same clear message
-        task, quality = task_of(args.env_id)
-        tried = ", ".join(str(root / relpath) for root in roots)
-        raise UserError(f"no robomimic dataset found (tried {tried}) and downloading {url} failed "
-                        f"({type(exc).__name__}: {exc}); generate one with `python scripts/generate_robomimic_demos.py "
-                        f"--task {task} --quality {quality} --num-demos 200` or pass --dataset-path")
-    return str(target)
-
-
-def download_robomimic_dataset(url: str, target: Path):
-    """Download one HDF5 file with a progress bar into a temp folder, and move it to `target` once complete."""
-    with tempfile.TemporaryDirectory() as tmp:
-        part = os.path.join(tmp, target.name)
-        with urllib.request.urlopen(url, timeout=30) as response, open(part, "wb") as out:
-            total = int(response.headers.get("Content-Length") or 0)
-            with tqdm(total=total, unit="B", unit_scale=True, desc=f"downloading {target.name}") as bar:
-                while chunk := response.read(1 << 20):
-                    out.write(chunk)
-                    bar.update(len(chunk))
-        if not h5py.is_hdf5(part):
-            raise RuntimeError("the download is not an HDF5 file")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.move(part, str(target))
-
-
-def read_array(group, key: str, path: str, where: str) -> np.ndarray:
-    if key not in group:
-        raise UserError(f"{path} has no '{where}/{key}'; the dataset is incomplete, regenerate or re-download it")
-    try:
-        return np.asarray(group[key][()])
-    except Exception as exc:
-        raise UserError(f"{path}: '{where}/{key}' cannot be read ({type(exc).__name__}); the dataset is corrupt")
-
-
-def load_robomimic_hdf5(path: str, env_id: str, obs_keys: list) -> dict:
-    """Read and validate a robomimic low-dim file: the `data` attribute env_args (JSON: env_name, type,
-    env_kwargs) and, per demo data/demo_<i>, obs/<key> (T, D) and actions_abs (T, 7 per arm). A file without
-    actions_abs, such as robomimic's own, has its delta `actions` converted along its `states`."""
-    try:
-        f = h5py.File(path, "r")
-    except Exception as exc:
-        raise UserError(f"{path} is not a readable HDF5 file ({type(exc).__name__}); regenerate or re-download it")
-    with f:
-        if "data" not in f or not isinstance(f["data"], h5py.Group):
-            raise UserError(f"{path} has no 'data' group; it is not a robomimic dataset")
-        data = f["data"]
-        if "env_args" not in data.attrs:
-            raise UserError(f"{path} has no 'env_args' attribute on 'data'; it is not a robomimic dataset")
-        try:
-            env_args = json.loads(data.attrs["env_args"])
-        except (TypeError, ValueError):
-            raise UserError(f"{path}: the 'env_args' attribute on 'data' is not JSON")
-        for key in ("env_name", "type", "env_kwargs"):
-            if not isinstance(env_args, dict) or key not in env_args:
-                raise UserError(f"{path}: the 'env_args' attribute on 'data' has no '{key}'")
-        task, _ = task_of(env_id)
-        env_name, n_arms = TASKS[task]
-        if env_args["env_name"] != env_name:
-            raise UserError(f"{path} holds {env_args['env_name']} demos, but --env-id {env_id} is robosuite's "
-                            f"{env_name}; pass the matching --env-id or --dataset-path")
-        demos = sorted((k for k in data if re.fullmatch(r"demo_\d+", k)), key=lambda k: int(k.split("_")[1]))
-        if not demos:
-            raise UserError(f"{path} has no 'data/demo_<i>' groups")
-        obs, actions, lengths, widths, converter = [], [], [], None, None
-        for name in demos:
-            where = f"data/{name}"
-            group = data[name]
-            source = "actions_abs"
-            if "actions_abs" not in group and "actions" in group and "states" in group:
-                source = "actions"  # robomimic's own files: delta actions, converted along the recorded states
-            if source not in group:
-                raise UserError(f"{path} has no '{where}/actions_abs', nor the 'actions' and 'states' to convert "
-                                f"from: this script learns absolute end-effector actions; generate demos that have "
-                                f"them with `python scripts/generate_robomimic_demos.py --task {task} --quality "
-                                f"{task_of(env_id)[1]} --num-demos 200`")
-            action = read_array(group, source, path, where)
-            if action.ndim != 2 or action.shape[1] != ENV_ARM_DIM * n_arms or len(action) == 0:
-                raise UserError(f"{path}: '{where}/{source}' has shape {action.shape}, expected "
-                                f"(T, {ENV_ARM_DIM * n_arms}) ([pos, axis-angle, gripper] for {n_arms} arm(s))")
-            if source == "actions":
-                states = read_array(group, "states", path, where)
-                if states.ndim != 2 or len(states) != len(action):
-                    raise UserError(f"{path}: '{where}/states' has shape {states.shape}, expected "
-                                    f"({len(action)}, S), one simulator state per action")
-                if converter is None:
-                    tqdm.write(f"{path} has no actions_abs: converting its delta actions to absolute ones along "
-                               f"the recorded states (robosuite)")
-                    converter = make_robosuite_env(env_args)
-                    converter.reset()
-                try:
-                    action = delta_to_absolute_actions(converter, states, action)
-                except Exception as exc:  # e.g. states recorded with another robosuite version's model
-                    raise UserError(f"{path}: converting '{where}/actions' to absolute actions failed "
-                                    f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})")
-            parts = []
-            for key in obs_keys:
-                part = read_array(group, f"obs/{key}", path, where)
-                if part.ndim == 1:
-                    part = part[:, None]
-                if part.ndim != 2 or len(part) != len(action):
-                    raise UserError(f"{path}: '{where}/obs/{key}' has shape {part.shape}, expected "
-                                    f"({len(action)}, D), one row per action")
-                parts.append(part)
-            if widths is None:
-                widths = [p.shape[1] for p in parts]
-            elif [p.shape[1] for p in parts] != widths:
-                raise UserError(f"{path}: '{where}/obs' has widths {[p.shape[1] for p in parts]} for "
-                                f"{', '.join(obs_keys)}, the first demo {widths}")
-            for key, value in [(source, action)] + list(zip([f"obs/{k}" for k in obs_keys], parts)):
-                if not np.isfinite(value).all():
-                    raise UserError(f"{path}: '{where}/{key}' contains NaN or inf values; the dataset is corrupt")
-            obs.append(np.concatenate(parts, axis=1))
-            actions.append(action)
-            lengths.append(len(action))
-        if converter is not None:
-            converter.close()
-    return {"obs": np.concatenate(obs).astype(np.float32),
-            "action": env_to_policy_action(np.concatenate(actions)).astype(np.float32),
-            "episode_ends": np.cumsum(lengths).astype(np.int64), "env_args": env_args,
-            "obs_widths": dict(zip(obs_keys, widths))}
-
-
 def load_dataset(args) -> dict:
-    """The training data of the benchmark: per-frame observations and actions, each episode's end index, and the
-    env_args a robomimic evaluation env is built from (None for Push-T)."""
-    if args.env_id != "pusht":
-        return load_robomimic_hdf5(locate_robomimic_dataset(args), args.env_id, obs_keys_of(args))
-    data = load_pusht_zarr(locate_pusht_dataset(args))
+    """The training data of the benchmark: per-frame observations and actions, and each episode's end index."""
+    data = load_pusht_zarr(locate_dataset(args))
     return {"obs": state_to_obs(data["state"], args.obs_type), "action": data["action"].astype(np.float32),
-            "episode_ends": data["episode_ends"], "env_args": None}
+            "episode_ends": data["episode_ends"]}
 
 
 def select_episodes(episode_ends: np.ndarray, max_episodes: Optional[int], seed: int) -> np.ndarray:
@@ -862,6 +410,20 @@ def make_windows(episode_ends: np.ndarray, episodes: np.ndarray, horizon: int, p
         frames = np.clip(first[:, None] + np.arange(horizon)[None, :], 0, length - 1)  # (W, horizon)
         windows.append(start + frames)
     return np.concatenate(windows).astype(np.int64)
+
+
+def training_windows(episode_ends: np.ndarray, episodes: np.ndarray, args) -> np.ndarray:
+    """The windows the training loop draws from: the obs_steps observations and, from the newest of them on, the
+    `horizon` actions to predict, padded by obs_steps - 1 frames before an episode and action_steps - 1 after it."""
+    window = args.obs_steps - 1 + args.horizon
+    return make_windows(episode_ends, episodes, window, args.obs_steps - 1, args.action_steps - 1)
+
+
+def window_tensors(frames: torch.Tensor, obs_all: torch.Tensor, action_all: torch.Tensor, args) -> tuple:
+    """A batch of windows, (B, obs_steps - 1 + horizon) frame indices -> what the policy sees, the observations of
+    the first obs_steps frames (B, To, Do), and what it learns to predict, the actions from the newest observation
+    on (B, H, Da)."""
+    return obs_all[frames[:, :args.obs_steps]], action_all[frames[:, args.obs_steps - 1:]]
 
 
 class Normalizer(nn.Module):
@@ -1036,9 +598,8 @@ class DDPM:
 
 # ------------------------------------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def evaluate_pusht(model, normalizer, diffusion, args, device, video_dir: Optional[str] = None, desc: str = "eval"):
-    """Roll out the policy in gym-pusht for `args.eval_episodes` episodes, `args.num_envs` at a time, with receding
-    horizon control.
+def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str] = None, desc: str = "eval"):
+    """Roll out the policy in `args.eval_episodes` episodes, `args.num_envs` at a time, with receding horizon control.
 
     Each replanning step feeds the last `obs_steps` observations and executes `action_steps` of the `horizon`
     predicted actions; DiffusionBC's chunk starts at the newest observation:
@@ -1051,20 +612,27 @@ def evaluate_pusht(model, normalizer, diffusion, args, device, video_dir: Option
     Then the newest 2 observations are fed again at time t+1. At the start of an episode the first observation is
     repeated to fill the history, as the training windows repeat the first frame.
 
-    Returns per-episode seeds, scores (max over the episode of clip(coverage / 0.95, 0, 1)) and successes
-    (coverage > 0.95 at some step), plus the mean inference time per batched chunk and per batch-1 chunk.
+    Returns the per-episode seeds, initial states, scores (max over the episode of clip(coverage / 0.95, 0, 1)) and
+    successes (coverage > 0.95 at some step), plus the mean inference time per batched chunk and per batch-1 chunk.
     """
     model.eval()
     generator = torch.Generator(device=device).manual_seed(args.eval_seed)  # eval never touches the training RNG
     num_envs = min(args.num_envs, args.eval_episodes)
     seeds = [args.eval_seed + i for i in range(args.eval_episodes)]
+    states = initial_states(args)  # (E, 5)
     scores, successes, chunk_ms = [], [], []
-    envs = gym.vector.SyncVectorEnv([make_pusht_env(args.max_episode_steps) for _ in range(num_envs)])
+    envs = gym.vector.SyncVectorEnv([make_env(args.max_episode_steps) for _ in range(num_envs)])
     bar = tqdm(total=args.eval_episodes, desc=desc, leave=False)
     for first in range(0, args.eval_episodes, num_envs):
         round_seeds = seeds[first:first + num_envs]
         n = len(round_seeds)
-        state, _ = envs.reset(seed=round_seeds + [None] * (num_envs - n))
+        state, _ = envs.reset(seed=round_seeds + [None] * (num_envs - n))  # also clears the vector env's autoreset
+        for i in range(n):  # then each episode starts from its own initial state
+            state[i] = envs.envs[i].reset(options={"reset_to_state": states[first + i]})[0]
+            if args.eval_states == "single":  # CleanDiffuser's setter: a fresh space, the angle before the position
+                envs.envs[i].unwrapped._setup()
+                set_pusht_state(envs.envs[i].unwrapped, states[first + i])
+                state[i] = envs.envs[i].unwrapped.get_obs()
         obs = state_to_obs(state, args.obs_type)  # (N, Do)
         history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (N, To, Do)
         done = np.zeros(num_envs, dtype=bool)
@@ -1081,7 +649,8 @@ def evaluate_pusht(model, normalizer, diffusion, args, device, video_dir: Option
                                      args.extra_sample_steps)
             chunk = normalizer["action"].unnormalize(chunk).cpu().numpy()  # (N, H, Da)
             if not np.isfinite(chunk[~done]).all():
-                raise UserError("the policy produced non-finite actions; the weights have diverged")
+                raise UserError("the policy produced non-finite actions; the weights have diverged: lower "
+                                "--learning-rate")
             chunk_ms.append((time.perf_counter() - start) * 1000)
             for action in chunk[:, :args.action_steps].transpose(1, 0, 2):
                 state, reward, terminated, truncated, _ = envs.step(action)  # action: (N, Da)
@@ -1114,120 +683,10 @@ def evaluate_pusht(model, normalizer, diffusion, args, device, video_dir: Option
                          args.extra_sample_steps).cpu()
         single_ms.append((time.perf_counter() - start) * 1000)
     model.train()
-    return {"seeds": seeds, "scores": scores, "successes": successes,
+    return {"eval_states": args.eval_states, "seeds": seeds, "initial_states": states.tolist(),
+            "scores": scores, "successes": successes,
             "score": float(np.mean(scores)), "success_rate": float(np.mean(successes)),
             "inference_ms_batch": float(np.median(chunk_ms)), "inference_ms_batch1": float(np.median(single_ms[1:]))}
-
-
-def take_replies(replies: dict, seeds: list, obs: np.ndarray, done: np.ndarray, success: np.ndarray, frames: dict,
-                 errors: dict) -> int:
-    """Take the envs' replies into a round's arrays, in place: new observations, successes (which end an episode)
-    and frames of the recorded envs; an error ends its episode as a failure. Returns how many episodes ended."""
-    ended = 0
-    for i, reply in replies.items():
-        if reply["render_error"] is not None and frames:
-            tqdm.write(f"no offscreen renderer works ({reply['render_error']}); continuing without video "
-                       f"(try MUJOCO_GL=egl or MUJOCO_GL=osmesa)")
-            frames.clear()
-        if reply["error"] is not None:
-            errors[str(seeds[i])] = reply["error"]
-            tqdm.write(f"episode seed {seeds[i]}: simulator error ({reply['error']}); counted as a failure")
-            done[i] = True
-            ended += 1
-            continue
-        obs[i] = reply["obs"]
-        if reply["frame"] is not None and i in frames:
-            frames[i].append(reply["frame"])
-        if reply["success"]:
-            success[i] = done[i] = True
-            ended += 1
-    return ended
-
-
-@torch.no_grad()
-def evaluate_robomimic(model, normalizer, diffusion, env_args, args, device, video_dir: Optional[str] = None,
-                       desc: str = "eval"):
-    """Roll out the policy in robosuite for `args.eval_episodes` episodes, `args.num_envs` at a time, with receding
-    horizon control.
-
-    Replanning works as in `evaluate_pusht`, whose docstring draws the timeline.
-
-    An episode succeeds, and ends, at the first step where the task is solved (`env._check_success()`, robosuite's
-    sparse reward of 1); otherwise it ends at the step limit. A simulator error ends its episode as a failure, is
-    logged with its seed, and the evaluation goes on. Returns per-episode seeds, scores (1 for a success: the score
-    is the success rate here) and successes, the errors by seed, plus the mean inference time per batched chunk and
-    per batch-1 chunk.
-    """
-    model.eval()
-    generator = torch.Generator(device=device).manual_seed(args.eval_seed)  # eval never touches the training RNG
-    num_envs = min(args.num_envs, args.eval_episodes)
-    seeds = [args.eval_seed + i for i in range(args.eval_episodes)]
-    max_steps = max_episode_steps_of(args)
-    action_dim = normalizer["action"].scale.numel()
-    scores, successes, chunk_ms, errors = [], [], [], {}
-    num_render = min(num_envs, args.video_episodes) if video_dir else 0
-    envs = RobosuiteVectorEnv(num_envs, env_args, obs_keys_of(args), num_render)
-    bar = tqdm(total=args.eval_episodes, desc=desc, leave=False)
-    for first in range(0, args.eval_episodes, num_envs):
-        round_seeds = seeds[first:first + num_envs]
-        n = len(round_seeds)
-        frames = {i: [] for i in range(min(n, num_render)) if first + i < args.video_episodes}  # recorded envs
-        done = np.zeros(n, dtype=bool)
-        success = np.zeros(n, dtype=bool)
-        obs = np.zeros((n, normalizer["obs"].scale.numel()), dtype=np.float32)  # (n, Do)
-        replies = envs.reset(dict(enumerate(round_seeds)), set(frames))
-        bar.update(take_replies(replies, round_seeds, obs, done, success, frames, errors))
-        history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (n, To, Do)
-        t = 0
-        while t < max_steps and not done.all():
-            live = np.flatnonzero(~done)  # only the unfinished episodes are planned and stepped
-            start = time.perf_counter()
-            obs_t = normalizer["obs"].normalize(torch.as_tensor(history[live], device=device))
-            chunk = diffusion.sample(model, obs_t, args.horizon, action_dim, generator, args.extra_sample_steps)
-            chunk = normalizer["action"].unnormalize(chunk).cpu().numpy()  # (L, H, Da)
-            if not np.isfinite(chunk).all():
-                raise UserError("the policy produced non-finite actions; the weights have diverged")
-            chunk_ms.append((time.perf_counter() - start) * 1000)
-            executed = chunk[:, :args.action_steps]  # (L, Ta, 10R)
-            executed = policy_to_env_action(executed.astype(np.float64))  # (L, Ta, 7R)
-            for j in range(args.action_steps):
-                obs = history[:, -1].copy()  # finished episodes keep their last observation
-                replies = envs.step({i: executed[k, j] for k, i in enumerate(live) if not done[i]}, set(frames))
-                bar.update(take_replies(replies, round_seeds, obs, done, success, frames, errors))
-                history = np.concatenate([history[:, 1:], obs[:, None]], axis=1)
-                t += 1
-                if t >= max_steps or done.all():
-                    break
-        bar.update(int((~done).sum()))  # the episodes that ran out of steps
-        scores.extend(success.astype(float).tolist())
-        successes.extend(success.tolist())
-        for i in (i for i in frames if frames[i]):
-            import imageio.v2 as imageio  # only needed for videos
-            os.makedirs(video_dir, exist_ok=True)
-            # fps 20: the control rate, so the video plays in real time
-            imageio.mimsave(os.path.join(video_dir, f"episode_{round_seeds[i]}.mp4"), frames[i], fps=20)
-    bar.close()
-    envs.close()
-    # Latency of one action chunk for a single env, the deployment case.
-    single = normalizer["obs"].normalize(torch.as_tensor(history[:1], device=device))
-    single_ms = []
-    for _ in range(5):
-        start = time.perf_counter()
-        diffusion.sample(model, single, args.horizon, action_dim, generator, args.extra_sample_steps).cpu()
-        single_ms.append((time.perf_counter() - start) * 1000)
-    model.train()
-    return {"seeds": seeds, "scores": scores, "successes": successes, "errors": errors,
-            "score": float(np.mean(scores)), "success_rate": float(np.mean(successes)),
-            "inference_ms_batch": float(np.median(chunk_ms)) if chunk_ms else float("nan"),
-            "inference_ms_batch1": float(np.median(single_ms[1:]))}
-
-
-def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Optional[str] = None,
-             desc: str = "eval"):
-    """Evaluate on the benchmark of --env-id: gym-pusht, or robosuite envs built from the dataset's env_args."""
-    if args.env_id == "pusht":
-        return evaluate_pusht(model, normalizer, diffusion, args, device, video_dir, desc)
-    return evaluate_robomimic(model, normalizer, diffusion, env_args, args, device, video_dir, desc)
 
 
 def summarize(history: list) -> dict:
@@ -1260,6 +719,11 @@ def load_checkpoint(path: str) -> dict:
                if not isinstance(ckpt, dict) or k not in ckpt]
     if missing:
         raise UserError(f"{path} is not a checkpoint of this script (missing {', '.join(missing)})")
+    script = os.path.basename(__file__)
+    saved_by = ckpt.get("script")  # checkpoints of older versions do not say; their architecture keys do
+    if saved_by not in (None, script) or not all(key in ckpt["args"] for key in ARCH_KEYS):
+        raise UserError(f"{path} was written by {saved_by or 'another script'}, not {script}; evaluate or resume it "
+                        f"with the script that trained it")
     return ckpt
 
 
@@ -1284,8 +748,6 @@ if __name__ == "__main__":
                 setattr(args, key, ckpt["args"][key])
         elif args.resume is not None:
             ckpt = load_checkpoint(args.resume)
-        set_benchmark_defaults(args)
-        if args.resume is not None:
             check_same_architecture(args, ckpt, args.resume)
         data = None
         if not args.eval_only:
@@ -1301,6 +763,25 @@ if __name__ == "__main__":
         torch.set_num_threads(args.num_threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
+    if not args.eval_only:
+        # Data: the whole low-dim dataset lives on the device; batches are gathered by index. This comes before
+        # anything is written, so that resuming on other data stops here.
+        episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
+        windows = training_windows(data["episode_ends"], episodes, args)
+        obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
+        action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
+        used_frames = torch.as_tensor(np.unique(windows), device=device)
+        normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
+                      "action": Normalizer.fit(action_all[used_frames]).to(device)}
+        obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
+        windows = torch.as_tensor(windows, device=device)
+        for key, value in (ckpt["normalizer"].items() if ckpt is not None else ()):
+            if not (torch.equal(value["low"], normalizer[key].low.cpu())
+                    and torch.equal(value["high"], normalizer[key].high.cpu())):
+                fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
+                     f"the dataset and --max-train-episodes of the original run")
+        print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
+
     if ckpt is not None and args.resume is not None:
         run_name = ckpt["args"]["run_name"]  # a resumed run continues in its own folder
     else:
@@ -1313,12 +794,11 @@ if __name__ == "__main__":
             fail(f"{run_dir} already exists; wait a second and start again")
     os.makedirs(run_dir, exist_ok=True)
 
-    obs_dim, action_dim = dims_of(data, ckpt)
-    env_args = ckpt.get("env_args") if args.eval_only else data["env_args"]  # robomimic's env is built from these
+    obs_dim, action_dim = dims_of(args)
     model = build_model(args, obs_dim, action_dim).to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
     n_params = sum(p.numel() for p in model.parameters())
-    print(f"DiffusionBC ({args.network}): {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
+    print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
           f"action {action_dim}, "
           f"horizon {args.horizon})")
     diffusion = DDPM(args.diffusion_steps, device)
@@ -1339,7 +819,7 @@ if __name__ == "__main__":
         normalizer = {k: Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
         ema.load_state_dict(ckpt["ema"])
         eval_start = time.time()
-        result = evaluate(ema, normalizer, diffusion, env_args, args, device, video_dir)
+        result = evaluate(ema, normalizer, diffusion, args, device, video_dir)
         result.update(step=ckpt["step"], checkpoint=args.checkpoint, eval_seconds=round(time.time() - eval_start, 1))
         write_json(eval_path, {"evaluations": [result], "summary": summarize([result])})
         writer.add_scalar("eval/score", result["score"], ckpt["step"])
@@ -1350,38 +830,19 @@ if __name__ == "__main__":
               f"{result['inference_ms_batch1']:.1f} ms per chunk at batch 1) -> {eval_path}")
         raise SystemExit(0)
 
-    # Data: the whole low-dim dataset lives on the device; batches are gathered by index.
-    episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
-    # A window holds the observations and, from the newest of them on, the `horizon` actions to predict.
-    window = args.obs_steps - 1 + args.horizon
-    windows = make_windows(data["episode_ends"], episodes, window, args.obs_steps - 1, args.action_steps - 1)
-    obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
-    action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
-    used_frames = torch.as_tensor(np.unique(windows), device=device)
-    normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
-                  "action": Normalizer.fit(action_all[used_frames]).to(device)}
-    obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
-    windows = torch.as_tensor(windows, device=device)
-    print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
-
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, betas=(0.95, 0.999),
                                   weight_decay=args.weight_decay)
 
-    def lr_lambda(step):  # linear warm-up, then cosine decay to 0 (Diffusion Policy)
-        if step < args.lr_warmup_steps:
-            return (step + 1) / (args.lr_warmup_steps + 1)
+    def lr_lambda(step):  # diffusers' "cosine" schedule, as Diffusion Policy trains: after `step` optimizer steps
+        if step < args.lr_warmup_steps:  # linear warm-up from 0 (the very first step has learning rate 0)
+            return step / max(1, args.lr_warmup_steps)
         progress = (step - args.lr_warmup_steps) / max(1, args.total_steps - args.lr_warmup_steps)
-        return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+        return max(0.0, 0.5 * (1 + math.cos(math.pi * progress)))  # then a half cosine down to 0
     lr_scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
     generator = torch.Generator(device=device).manual_seed(args.seed)  # batches, noise and steps all draw from this
 
     step, history = 0, []
     if ckpt is not None:
-        for key, value in ckpt["normalizer"].items():
-            if not (torch.equal(value["low"], normalizer[key].low.cpu())
-                    and torch.equal(value["high"], normalizer[key].high.cpu())):
-                fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
-                     f"the dataset and --max-train-episodes of the original run")
         try:
             model.load_state_dict(ckpt["model"])
             ema.load_state_dict(ckpt["ema"])
@@ -1390,7 +851,13 @@ if __name__ == "__main__":
         optimizer.load_state_dict(ckpt["optimizer"])
         lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
         step = ckpt["step"]
-        generator.set_state(ckpt["rng"]["generator"])
+        saved_device = ckpt["rng"].get("generator_device", "cpu")
+        if saved_device == device.type:
+            generator.set_state(ckpt["rng"]["generator"])
+        else:  # a CUDA generator's state does not fit a CPU generator, nor the other way round: reseed it, by step
+            generator.manual_seed(args.seed + step)
+            tqdm.write(f"warning: {args.resume} was saved on {saved_device}, this run is on {device.type}: the batch "
+                       f"sampler is reseeded, so batches from step {step} on differ from an uninterrupted run")
         torch.set_rng_state(ckpt["rng"]["torch"])
         np.random.set_state(ckpt["rng"]["numpy"])
         random.setstate(ckpt["rng"]["python"])
@@ -1402,10 +869,12 @@ if __name__ == "__main__":
     def checkpoint_payload():
         return {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
                 "lr_scheduler": lr_scheduler.state_dict(), "step": step,
-                "rng": {"generator": generator.get_state(), "torch": torch.get_rng_state(),
+                "rng": {"generator": generator.get_state(), "generator_device": device.type,
+                        "torch": torch.get_rng_state(),
                         "numpy": np.random.get_state(), "python": random.getstate()},
                 "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
-                "args": {**asdict(args), "run_name": run_name}, "env_args": env_args, "num_parameters": n_params,
+                "script": os.path.basename(__file__),
+                "args": {**asdict(args), "run_name": run_name}, "num_parameters": n_params,
                 "train_seconds": train_seconds}
 
     saved_step = ckpt["step"] if ckpt is not None else None
@@ -1422,8 +891,8 @@ if __name__ == "__main__":
         global saved_step, train_seconds, segment_start, segment_step
         train_seconds += time.time() - segment_start
         eval_start = time.time()
-        result = evaluate(ema, normalizer, diffusion, env_args, args, device,
-                          video_dir and os.path.join(video_dir, str(step)), desc=f"eval @ {step}")
+        result = evaluate(ema, normalizer, diffusion, args, device, video_dir and os.path.join(video_dir, str(step)),
+                          desc=f"eval @ {step}")
         result.update(step=step, train_seconds=round(train_seconds, 3), eval_seconds=round(time.time() - eval_start, 3))
         history.append(result)
         write_json(eval_path, {"evaluations": history, "summary": summarize(history)})
@@ -1447,8 +916,7 @@ if __name__ == "__main__":
     bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True)
     while step < args.total_steps:
         batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
-        obs = obs_all[batch[:, :args.obs_steps]]  # (B, To, Do)
-        actions = action_all[batch[:, args.obs_steps - 1:]]  # (B, H, Da)
+        obs, actions = window_tensors(batch, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
         loss = diffusion.loss(model, actions, obs, generator)
         if not torch.isfinite(loss):
             bar.close()
@@ -1459,7 +927,7 @@ if __name__ == "__main__":
         optimizer.step()
         lr_scheduler.step()
         step += 1
-        decay = min(args.ema_max_decay, 1 - step ** -args.ema_power)  # 0 at the first step: a plain copy
+        decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy
         with torch.no_grad():
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1 - decay)
@@ -1477,7 +945,7 @@ if __name__ == "__main__":
                 run_evaluation()
             except UserError as exc:
                 bar.close()
-                fail(f"{exc} at step {step}; lower --learning-rate ({kept_checkpoint()})")
+                fail(f"{exc} at step {step} ({kept_checkpoint()})")
     bar.close()
     summary = summarize(history)
     write_json(eval_path, {"evaluations": history, "summary": summary})

@@ -112,7 +112,8 @@ class Args:
     lr_warmup_steps: int = 500
     """linear warm-up steps before the cosine decay (Diffusion Policy)"""
     ema_power: float = 0.75
-    """EMA warm-up power: decay = min(max_decay, 1 - step^-power) after step updates (Diffusion Policy's EMAModel)"""
+    """EMA warm-up power: decay = min(max_decay, 1 - (n - 1)^-power) at update n, 0 at the first two (Diffusion
+    Policy's EMAModel)"""
     ema_max_decay: float = 0.9999
     """EMA decay cap (Diffusion Policy's EMAModel)"""
     eval_every: int = 100_000
@@ -122,8 +123,8 @@ class Args:
     eval_seed: int = 100_000
     """seed of the first evaluation episode; episode i uses eval_seed + i (disjoint from the demonstrations)"""
     eval_states: Literal["dp", "gym", "single"] = "dp"
-    """initial states: dp = Diffusion Policy's test states for the seeds, gym = gym-pusht's reset(seed) draw, single =
-    one state (seed eval_seed's dp state) for every episode, as CleanDiffuser's evaluation does (see `initial_states`)"""
+    """initial states of the episodes: dp = Diffusion Policy's test states of their seeds; gym = gym-pusht's
+    reset(seed) draw; single = CleanDiffuser's one state for --seed, in every episode (see `initial_states`)"""
     num_envs: int = 50
     """evaluation envs stepped together, with one batched denoising call per replanning step"""
     max_episode_steps: int = 300
@@ -261,18 +262,27 @@ def gym_initial_state(seed: int) -> np.ndarray:
     return np.array(agent + block + [rng.uniform(-np.pi, np.pi)], dtype=np.float64)
 
 
+def cleandiffuser_initial_state(seed: int) -> np.ndarray:
+    """The one state CleanDiffuser's Push-T pipelines (pipelines/dp_pusht.py) evaluate from, for training seed `seed`.
+
+    It seeds numpy's global RNG with the training seed, then builds one env, which draws its own seed once,
+    np.random.randint(0, 25536), and is never reseeded: every reset, in every episode of every evaluation, replays
+    Diffusion Policy's draw for that env seed (seed 0: env seed 2732, state [297, 62, 165, 331, 6.146]).
+    """
+    return dp_initial_state(np.random.RandomState(seed).randint(0, 25536))
+
+
 def initial_states(args) -> np.ndarray:
     """(eval_episodes, 5) initial states of the evaluation episodes, in episode order; episode i has seed eval_seed + i.
 
-    Every mode sets its state through gym-pusht's `reset_to_state`, which, like Diffusion Policy's test envs
-    (`legacy_test: True` in its pusht_lowdim task), sets the block's position before its angle. For "single", see
-    the `eval_states` flag: CleanDiffuser never reseeds its envs, so all its episodes start from one state.
+    "dp" and "gym" set their state through gym-pusht's `reset_to_state`, which, like Diffusion Policy's test envs
+    (`legacy_test: True` in its pusht_lowdim task), sets the block's position before its angle. "single" is
+    CleanDiffuser's protocol: one state for all episodes, set with the angle first (its env has legacy=False).
     """
-    seeds = range(args.eval_seed, args.eval_seed + args.eval_episodes)
     if args.eval_states == "single":
-        return np.repeat(dp_initial_state(args.eval_seed)[None], args.eval_episodes, axis=0)
+        return np.repeat(cleandiffuser_initial_state(args.seed)[None], args.eval_episodes, axis=0)
     draw = dp_initial_state if args.eval_states == "dp" else gym_initial_state
-    return np.stack([draw(seed) for seed in seeds])
+    return np.stack([draw(seed) for seed in range(args.eval_seed, args.eval_seed + args.eval_episodes)])
 
 
 def set_pusht_state(env, state):
@@ -414,6 +424,18 @@ def make_windows(episode_ends: np.ndarray, episodes: np.ndarray, horizon: int, p
         frames = np.clip(first[:, None] + np.arange(horizon)[None, :], 0, length - 1)  # (W, horizon)
         windows.append(start + frames)
     return np.concatenate(windows).astype(np.int64)
+
+
+def training_windows(episode_ends: np.ndarray, episodes: np.ndarray, args) -> np.ndarray:
+    """The windows the training loop draws from: `horizon` frames, padded by obs_steps - 1 frames before an episode
+    and action_steps - 1 after it (Diffusion Policy's pad_before and pad_after)."""
+    return make_windows(episode_ends, episodes, args.horizon, args.obs_steps - 1, args.action_steps - 1)
+
+
+def window_tensors(frames: torch.Tensor, obs_all: torch.Tensor, action_all: torch.Tensor, args) -> tuple:
+    """A batch of windows, (B, horizon) frame indices -> what the policy sees, the observations of the first
+    obs_steps frames (B, To, Do), and what it learns to predict, the actions of all `horizon` frames (B, H, Da)."""
+    return obs_all[frames[:, :args.obs_steps]], action_all[frames]
 
 
 class Normalizer(nn.Module):
@@ -685,6 +707,10 @@ def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str
         state, _ = envs.reset(seed=round_seeds + [None] * (num_envs - n))  # also clears the vector env's autoreset
         for i in range(n):  # then each episode starts from its own initial state
             state[i] = envs.envs[i].reset(options={"reset_to_state": states[first + i]})[0]
+            if args.eval_states == "single":  # CleanDiffuser's setter: a fresh space, the angle before the position
+                envs.envs[i].unwrapped._setup()
+                set_pusht_state(envs.envs[i].unwrapped, states[first + i])
+                state[i] = envs.envs[i].unwrapped.get_obs()
         obs = state_to_obs(state, args.obs_type)  # (N, Do)
         history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (N, To, Do)
         done = np.zeros(num_envs, dtype=bool)
@@ -700,7 +726,8 @@ def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str
             chunk = diffusion.sample(model, obs_t, args.horizon, normalizer["action"].scale.numel(), generator)
             chunk = normalizer["action"].unnormalize(chunk).cpu().numpy()  # (N, H, Da)
             if not np.isfinite(chunk[~done]).all():
-                raise UserError("the policy produced non-finite actions; the weights have diverged")
+                raise UserError("the policy produced non-finite actions; the weights have diverged: lower "
+                                "--learning-rate")
             chunk_ms.append((time.perf_counter() - start) * 1000)
             for action in chunk[:, args.obs_steps - 1:args.obs_steps - 1 + args.action_steps].transpose(1, 0, 2):
                 state, reward, terminated, truncated, _ = envs.step(action)  # action: (N, Da)
@@ -768,6 +795,11 @@ def load_checkpoint(path: str) -> dict:
                if not isinstance(ckpt, dict) or k not in ckpt]
     if missing:
         raise UserError(f"{path} is not a checkpoint of this script (missing {', '.join(missing)})")
+    script = os.path.basename(__file__)
+    saved_by = ckpt.get("script")  # checkpoints of older versions do not say; their architecture keys do
+    if saved_by not in (None, script) or not all(key in ckpt["args"] for key in ARCH_KEYS):
+        raise UserError(f"{path} was written by {saved_by or 'another script'}, not {script}; evaluate or resume it "
+                        f"with the script that trained it")
     return ckpt
 
 
@@ -807,6 +839,25 @@ if __name__ == "__main__":
         torch.set_num_threads(args.num_threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
+    if not args.eval_only:
+        # Data: the whole low-dim dataset lives on the device; batches are gathered by index. This comes before
+        # anything is written, so that resuming on other data stops here.
+        episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
+        windows = training_windows(data["episode_ends"], episodes, args)
+        obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
+        action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
+        used_frames = torch.as_tensor(np.unique(windows), device=device)
+        normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
+                      "action": Normalizer.fit(action_all[used_frames]).to(device)}
+        obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
+        windows = torch.as_tensor(windows, device=device)
+        for key, value in (ckpt["normalizer"].items() if ckpt is not None else ()):
+            if not (torch.equal(value["low"], normalizer[key].low.cpu())
+                    and torch.equal(value["high"], normalizer[key].high.cpu())):
+                fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
+                     f"the dataset and --max-train-episodes of the original run")
+        print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
+
     if ckpt is not None and args.resume is not None:
         run_name = ckpt["args"]["run_name"]  # a resumed run continues in its own folder
     else:
@@ -823,7 +874,8 @@ if __name__ == "__main__":
     model = build_model(args, obs_dim, action_dim).to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
     n_params = sum(p.numel() for p in model.parameters())
-    print(f"DiT1dLnet: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, action {action_dim}, "
+    print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
+          f"action {action_dim}, "
           f"horizon {args.horizon})")
     diffusion = DDPM(args.diffusion_steps, device)
 
@@ -854,36 +906,19 @@ if __name__ == "__main__":
               f"{result['inference_ms_batch1']:.1f} ms per chunk at batch 1) -> {eval_path}")
         raise SystemExit(0)
 
-    # Data: the whole low-dim dataset lives on the device; batches are gathered by index.
-    episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
-    windows = make_windows(data["episode_ends"], episodes, args.horizon, args.obs_steps - 1, args.action_steps - 1)
-    obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
-    action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
-    used_frames = torch.as_tensor(np.unique(windows), device=device)
-    normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
-                  "action": Normalizer.fit(action_all[used_frames]).to(device)}
-    obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
-    windows = torch.as_tensor(windows, device=device)
-    print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
-
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, betas=(0.95, 0.999),
                                   weight_decay=args.weight_decay)
 
-    def lr_lambda(step):  # linear warm-up, then cosine decay to 0 (Diffusion Policy)
-        if step < args.lr_warmup_steps:
-            return (step + 1) / (args.lr_warmup_steps + 1)
+    def lr_lambda(step):  # diffusers' "cosine" schedule, as Diffusion Policy trains: after `step` optimizer steps
+        if step < args.lr_warmup_steps:  # linear warm-up from 0 (the very first step has learning rate 0)
+            return step / max(1, args.lr_warmup_steps)
         progress = (step - args.lr_warmup_steps) / max(1, args.total_steps - args.lr_warmup_steps)
-        return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+        return max(0.0, 0.5 * (1 + math.cos(math.pi * progress)))  # then a half cosine down to 0
     lr_scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
     generator = torch.Generator(device=device).manual_seed(args.seed)  # batches, noise and steps all draw from this
 
     step, history = 0, []
     if ckpt is not None:
-        for key, value in ckpt["normalizer"].items():
-            if not (torch.equal(value["low"], normalizer[key].low.cpu())
-                    and torch.equal(value["high"], normalizer[key].high.cpu())):
-                fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
-                     f"the dataset and --max-train-episodes of the original run")
         try:
             model.load_state_dict(ckpt["model"])
             ema.load_state_dict(ckpt["ema"])
@@ -892,7 +927,13 @@ if __name__ == "__main__":
         optimizer.load_state_dict(ckpt["optimizer"])
         lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
         step = ckpt["step"]
-        generator.set_state(ckpt["rng"]["generator"])
+        saved_device = ckpt["rng"].get("generator_device", "cpu")
+        if saved_device == device.type:
+            generator.set_state(ckpt["rng"]["generator"])
+        else:  # a CUDA generator's state does not fit a CPU generator, nor the other way round: reseed it, by step
+            generator.manual_seed(args.seed + step)
+            tqdm.write(f"warning: {args.resume} was saved on {saved_device}, this run is on {device.type}: the batch "
+                       f"sampler is reseeded, so batches from step {step} on differ from an uninterrupted run")
         torch.set_rng_state(ckpt["rng"]["torch"])
         np.random.set_state(ckpt["rng"]["numpy"])
         random.setstate(ckpt["rng"]["python"])
@@ -904,9 +945,11 @@ if __name__ == "__main__":
     def checkpoint_payload():
         return {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
                 "lr_scheduler": lr_scheduler.state_dict(), "step": step,
-                "rng": {"generator": generator.get_state(), "torch": torch.get_rng_state(),
+                "rng": {"generator": generator.get_state(), "generator_device": device.type,
+                        "torch": torch.get_rng_state(),
                         "numpy": np.random.get_state(), "python": random.getstate()},
                 "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
+                "script": os.path.basename(__file__),
                 "args": {**asdict(args), "run_name": run_name}, "num_parameters": n_params,
                 "train_seconds": train_seconds}
 
@@ -949,8 +992,7 @@ if __name__ == "__main__":
     bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True)
     while step < args.total_steps:
         batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
-        obs = obs_all[batch[:, :args.obs_steps]]  # (B, To, Do)
-        actions = action_all[batch]  # (B, H, Da)
+        obs, actions = window_tensors(batch, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
         loss = diffusion.loss(model, actions, obs, generator)
         if not torch.isfinite(loss):
             bar.close()
@@ -961,7 +1003,7 @@ if __name__ == "__main__":
         optimizer.step()
         lr_scheduler.step()
         step += 1
-        decay = min(args.ema_max_decay, 1 - step ** -args.ema_power)  # 0 at the first step: a plain copy
+        decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy
         with torch.no_grad():
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1 - decay)
@@ -979,7 +1021,7 @@ if __name__ == "__main__":
                 run_evaluation()
             except UserError as exc:
                 bar.close()
-                fail(f"{exc} at step {step}; lower --learning-rate ({kept_checkpoint()})")
+                fail(f"{exc} at step {step} ({kept_checkpoint()})")
     bar.close()
     summary = summarize(history)
     write_json(eval_path, {"evaluations": history, "summary": summary})

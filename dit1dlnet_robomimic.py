@@ -115,7 +115,8 @@ class Args:
     lr_warmup_steps: int = 500
     """linear warm-up steps before the cosine decay (Diffusion Policy)"""
     ema_power: float = 0.75
-    """EMA warm-up power: decay = min(max_decay, 1 - step^-power) after step updates (Diffusion Policy's EMAModel)"""
+    """EMA warm-up power: decay = min(max_decay, 1 - (n - 1)^-power) at update n, 0 at the first two (Diffusion
+    Policy's EMAModel)"""
     ema_max_decay: float = 0.9999
     """EMA decay cap (Diffusion Policy's EMAModel)"""
     eval_every: int = 100_000
@@ -324,8 +325,9 @@ def dims_of(data: Optional[dict], ckpt: Optional[dict]) -> tuple:
     return ckpt["normalizer"]["obs"]["low"].numel(), ckpt["normalizer"]["action"]["low"].numel()
 
 
-def make_env(env_args: dict, render: bool = False):
-    """The robosuite env of a dataset's env_args, with every arm on absolute world-frame pose control.
+def make_env(env_args: dict, render: bool = False, action_space: str = "absolute"):
+    """The robosuite env of a dataset's env_args, with every arm on absolute world-frame pose control (with
+    action_space "delta": on robosuite's default delta controller, with which robomimic recorded its `actions`).
 
     An action is [x, y, z, axis-angle (3), gripper] per arm: the pose the controller drives the grip site to. Its
     orientation observation is `robot0_eef_quat_site`, turned about 90 degrees about z from `robot0_eef_quat`; the
@@ -340,8 +342,9 @@ def make_env(env_args: dict, render: bool = False):
     logger.setLevel(logging.WARNING)  # and its controller loader logs every config file it reads at INFO level
     robots = env_args["env_kwargs"].get("robots", "Panda")
     cfg = load_composite_controller_config(controller="BASIC", robot=robots if isinstance(robots, str) else robots[0])
-    cfg["body_parts"]["right"]["input_type"] = "absolute"
-    cfg["body_parts"]["right"]["input_ref_frame"] = "world"  # the default, the robot's base, misplaces world targets
+    if action_space == "absolute":  # the default is OSC_POSE with delta input in the robot's base frame
+        cfg["body_parts"]["right"]["input_type"] = "absolute"
+        cfg["body_parts"]["right"]["input_ref_frame"] = "world"  # the base frame would misplace world targets
     cfg["body_parts"] = {"right": cfg["body_parts"]["right"]}  # a Panda has one arm; robosuite warns of the others
     kwargs = {**env_args["env_kwargs"], "controller_configs": cfg, "has_renderer": False,
               "has_offscreen_renderer": render, "use_camera_obs": False, "use_object_obs": True,
@@ -405,7 +408,7 @@ def delta_to_absolute_actions(env, states: np.ndarray, deltas: np.ndarray) -> np
     return absolute
 
 
-def env_worker(pipe, env_args: dict, obs_keys: list, render: bool):
+def env_worker(pipe, env_args: dict, obs_keys: list, render: bool, action_space: str):
     """One robosuite env in its own process, driven through a pipe.
 
     Commands: ("reset", (seed, record)), ("step", (action (7R,), record)), ("close", None). Each reply is a dict with
@@ -425,14 +428,14 @@ def env_worker(pipe, env_args: dict, obs_keys: list, render: bool):
                 if env is None:
                     if render:
                         try:
-                            env = make_env(env_args, render=True)
+                            env = make_env(env_args, render=True, action_space=action_space)
                             env.reset()
                             render_frame(env)
                         except Exception as exc:  # no EGL/OSMesa: go on without video
                             render, env = False, None
                             reply["render_error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
                     if env is None:
-                        env = make_env(env_args)
+                        env = make_env(env_args, action_space=action_space)
                 seed_env(env, seed)
                 obs = env.reset()
             else:
@@ -456,8 +459,10 @@ class RobosuiteVectorEnv:
     envs warn once when the machine has less memory available than they need.
     """
     GB_PER_ENV = 0.8
+    REPLY_TIMEOUT_S = 300  # far above a step (ms) or a reset that builds the env (seconds): the worker has hung
 
-    def __init__(self, num_envs: int, env_args: dict, obs_keys: list, num_render: int = 0):
+    def __init__(self, num_envs: int, env_args: dict, obs_keys: list, num_render: int = 0,
+                 action_space: str = "absolute"):
         try:  # Linux; elsewhere no warning
             with open("/proc/meminfo") as f:
                 available = next(int(line.split()[1]) for line in f if line.startswith("MemAvailable")) / 2 ** 20
@@ -469,7 +474,7 @@ class RobosuiteVectorEnv:
                        f"episode), lower --num-envs")
         # forkserver: workers fork from a clean server process, not from this one with its torch and logging threads
         self.context = mp.get_context("forkserver")
-        self.env_args, self.obs_keys, self.num_render = env_args, obs_keys, num_render
+        self.env_args, self.obs_keys, self.num_render, self.action_space = env_args, obs_keys, num_render, action_space
         self.pipes, self.procs = [None] * num_envs, [None] * num_envs
         for i in range(num_envs):
             self._start(i)
@@ -477,7 +482,7 @@ class RobosuiteVectorEnv:
     def _start(self, i: int):
         parent, child = self.context.Pipe()
         proc = self.context.Process(target=env_worker, args=(child, self.env_args, self.obs_keys,
-                                                             i < self.num_render), daemon=True)
+                                                             i < self.num_render, self.action_space), daemon=True)
         proc.start()
         child.close()
         self.pipes[i], self.procs[i] = parent, proc
@@ -494,13 +499,15 @@ class RobosuiteVectorEnv:
         for i in commands:
             if i not in failed:
                 try:
-                    replies[i] = self.pipes[i].recv()
-                    continue
+                    if self.pipes[i].poll(self.REPLY_TIMEOUT_S):
+                        replies[i] = self.pipes[i].recv()
+                        continue
+                    failed[i] = f"no reply within {self.REPLY_TIMEOUT_S} s"
                 except (BrokenPipeError, ConnectionError, EOFError) as exc:
                     failed[i] = type(exc).__name__
             replies[i] = {"obs": None, "success": False, "frame": None, "render_error": None,
-                          "error": f"the env process died ({failed[i]}); if the machine ran out of memory, "
-                                   f"lower --num-envs"}
+                          "error": f"the env process stopped ({failed[i]}) and was restarted; if the machine ran "
+                                   f"out of memory, lower --num-envs"}
             self.procs[i].kill()
             self._start(i)
         return replies
@@ -589,10 +596,11 @@ def read_array(group, key: str, path: str, where: str) -> np.ndarray:
         raise UserError(f"{path}: '{where}/{key}' cannot be read ({type(exc).__name__}); the dataset is corrupt")
 
 
-def load_robomimic_hdf5(path: str, env_id: str, obs_keys: list) -> dict:
+def load_robomimic_hdf5(path: str, env_id: str, obs_keys: list, action_space: str = "absolute") -> dict:
     """Read and validate a robomimic low-dim file: the `data` attribute env_args (JSON: env_name, type,
     env_kwargs) and, per demo data/demo_<i>, obs/<key> (T, D) and actions_abs (T, 7 per arm). A file without
-    actions_abs, such as robomimic's own, has its delta `actions` converted along its `states`."""
+    actions_abs, such as robomimic's own, has its delta `actions` converted along its `states`. With action_space
+    "delta", the delta `actions` are read as they are instead (policy action = env action, 7 per arm)."""
     try:
         f = h5py.File(path, "r")
     except Exception as exc:
@@ -622,9 +630,13 @@ def load_robomimic_hdf5(path: str, env_id: str, obs_keys: list) -> dict:
         for name in demos:
             where = f"data/{name}"
             group = data[name]
-            source = "actions_abs"
-            if "actions_abs" not in group and "actions" in group and "states" in group:
+            source = "actions_abs" if action_space == "absolute" else "actions"
+            if source == "actions_abs" and "actions_abs" not in group and "actions" in group and "states" in group:
                 source = "actions"  # robomimic's own files: delta actions, converted along the recorded states
+            convert = source == "actions" and action_space == "absolute"
+            if source not in group and action_space == "delta":
+                raise UserError(f"{path} has no '{where}/actions', the delta actions that --action-space delta "
+                                f"learns; pass --action-space absolute")
             if source not in group:
                 raise UserError(f"{path} has no '{where}/actions_abs', nor the 'actions' and 'states' to convert "
                                 f"from: this script learns absolute end-effector actions; generate demos that have "
@@ -634,7 +646,7 @@ def load_robomimic_hdf5(path: str, env_id: str, obs_keys: list) -> dict:
             if action.ndim != 2 or action.shape[1] != ENV_ARM_DIM * n_arms or len(action) == 0:
                 raise UserError(f"{path}: '{where}/{source}' has shape {action.shape}, expected "
                                 f"(T, {ENV_ARM_DIM * n_arms}) ([pos, axis-angle, gripper] for {n_arms} arm(s))")
-            if source == "actions":
+            if convert:
                 states = read_array(group, "states", path, where)
                 if states.ndim != 2 or len(states) != len(action):
                     raise UserError(f"{path}: '{where}/states' has shape {states.shape}, expected "
@@ -671,8 +683,9 @@ def load_robomimic_hdf5(path: str, env_id: str, obs_keys: list) -> dict:
             lengths.append(len(action))
         if converter is not None:
             converter.close()
+    action = np.concatenate(actions)  # (N, 7R)
     return {"obs": np.concatenate(obs).astype(np.float32),
-            "action": env_to_policy_action(np.concatenate(actions)).astype(np.float32),
+            "action": (env_to_policy_action(action) if action_space == "absolute" else action).astype(np.float32),
             "episode_ends": np.cumsum(lengths).astype(np.int64), "env_args": env_args,
             "obs_widths": dict(zip(obs_keys, widths))}
 
@@ -711,6 +724,18 @@ def make_windows(episode_ends: np.ndarray, episodes: np.ndarray, horizon: int, p
         frames = np.clip(first[:, None] + np.arange(horizon)[None, :], 0, length - 1)  # (W, horizon)
         windows.append(start + frames)
     return np.concatenate(windows).astype(np.int64)
+
+
+def training_windows(episode_ends: np.ndarray, episodes: np.ndarray, args) -> np.ndarray:
+    """The windows the training loop draws from: `horizon` frames, padded by obs_steps - 1 frames before an episode
+    and action_steps - 1 after it (Diffusion Policy's pad_before and pad_after)."""
+    return make_windows(episode_ends, episodes, args.horizon, args.obs_steps - 1, args.action_steps - 1)
+
+
+def window_tensors(frames: torch.Tensor, obs_all: torch.Tensor, action_all: torch.Tensor, args) -> tuple:
+    """A batch of windows, (B, horizon) frame indices -> what the policy sees, the observations of the first
+    obs_steps frames (B, To, Do), and what it learns to predict, the actions of all `horizon` frames (B, H, Da)."""
+    return obs_all[frames[:, :args.obs_steps]], action_all[frames]
 
 
 class Normalizer(nn.Module):
@@ -1003,7 +1028,7 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
     seeds = [args.eval_seed + i for i in range(args.eval_episodes)]
     max_steps = max_episode_steps_of(args)
     action_dim = normalizer["action"].scale.numel()
-    scores, successes, chunk_ms, errors = [], [], [], {}
+    scores, successes, chunk_ms, errors, final_obs = [], [], [], {}, []
     num_render = min(num_envs, args.video_episodes) if video_dir else 0
     envs = RobosuiteVectorEnv(num_envs, env_args, obs_keys_of(args), num_render)
     bar = tqdm(total=args.eval_episodes, desc=desc, leave=False)
@@ -1025,7 +1050,8 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
             chunk = diffusion.sample(model, obs_t, args.horizon, action_dim, generator)
             chunk = normalizer["action"].unnormalize(chunk).cpu().numpy()  # (L, H, Da)
             if not np.isfinite(chunk).all():
-                raise UserError("the policy produced non-finite actions; the weights have diverged")
+                raise UserError("the policy produced non-finite actions; the weights have diverged: lower "
+                                "--learning-rate")
             chunk_ms.append((time.perf_counter() - start) * 1000)
             executed = chunk[:, args.obs_steps - 1:args.obs_steps - 1 + args.action_steps]  # (L, Ta, 10R)
             executed = policy_to_env_action(executed.astype(np.float64))  # (L, Ta, 7R)
@@ -1038,6 +1064,7 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
                 if t >= max_steps or done.all():
                     break
         bar.update(int((~done).sum()))  # the episodes that ran out of steps
+        final_obs.extend(history[:, -1].tolist())
         scores.extend(success.astype(float).tolist())
         successes.extend(success.tolist())
         for i in (i for i in frames if frames[i]):
@@ -1047,6 +1074,10 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
             imageio.mimsave(os.path.join(video_dir, f"episode_{round_seeds[i]}.mp4"), frames[i], fps=20)
     bar.close()
     envs.close()
+    if len(errors) == args.eval_episodes:  # a systematic failure, not bad luck: never report it as a 0.0 score
+        seed, error = next(iter(errors.items()))
+        raise UserError(f"all {args.eval_episodes} evaluation episodes ended in a simulator error (seed {seed}: "
+                        f"{error})")
     # Latency of one action chunk for a single env, the deployment case.
     single = normalizer["obs"].normalize(torch.as_tensor(history[:1], device=device))
     single_ms = []
@@ -1055,7 +1086,7 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
         diffusion.sample(model, single, args.horizon, action_dim, generator).cpu()
         single_ms.append((time.perf_counter() - start) * 1000)
     model.train()
-    return {"seeds": seeds, "scores": scores, "successes": successes, "errors": errors,
+    return {"seeds": seeds, "scores": scores, "successes": successes, "errors": errors, "final_obs": final_obs,
             "score": float(np.mean(scores)), "success_rate": float(np.mean(successes)),
             "inference_ms_batch": float(np.median(chunk_ms)) if chunk_ms else float("nan"),
             "inference_ms_batch1": float(np.median(single_ms[1:]))}
@@ -1091,6 +1122,11 @@ def load_checkpoint(path: str) -> dict:
                            "env_args") if not isinstance(ckpt, dict) or k not in ckpt]
     if missing:
         raise UserError(f"{path} is not a checkpoint of this script (missing {', '.join(missing)})")
+    script = os.path.basename(__file__)
+    saved_by = ckpt.get("script")  # checkpoints of older versions do not say; their architecture keys do
+    if saved_by not in (None, script) or not all(key in ckpt["args"] for key in ARCH_KEYS):
+        raise UserError(f"{path} was written by {saved_by or 'another script'}, not {script}; evaluate or resume it "
+                        f"with the script that trained it")
     return ckpt
 
 
@@ -1130,6 +1166,25 @@ if __name__ == "__main__":
         torch.set_num_threads(args.num_threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
+    if not args.eval_only:
+        # Data: the whole low-dim dataset lives on the device; batches are gathered by index. This comes before
+        # anything is written, so that resuming on other data stops here.
+        episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
+        windows = training_windows(data["episode_ends"], episodes, args)
+        obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
+        action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
+        used_frames = torch.as_tensor(np.unique(windows), device=device)
+        normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
+                      "action": Normalizer.fit(action_all[used_frames]).to(device)}
+        obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
+        windows = torch.as_tensor(windows, device=device)
+        for key, value in (ckpt["normalizer"].items() if ckpt is not None else ()):
+            if not (torch.equal(value["low"], normalizer[key].low.cpu())
+                    and torch.equal(value["high"], normalizer[key].high.cpu())):
+                fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
+                     f"the dataset and --max-train-episodes of the original run")
+        print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
+
     if ckpt is not None and args.resume is not None:
         run_name = ckpt["args"]["run_name"]  # a resumed run continues in its own folder
     else:
@@ -1147,7 +1202,8 @@ if __name__ == "__main__":
     model = build_model(args, obs_dim, action_dim).to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
     n_params = sum(p.numel() for p in model.parameters())
-    print(f"DiT1dLnet: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, action {action_dim}, "
+    print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
+          f"action {action_dim}, "
           f"horizon {args.horizon})")
     diffusion = DDPM(args.diffusion_steps, device)
 
@@ -1178,36 +1234,19 @@ if __name__ == "__main__":
               f"{result['inference_ms_batch1']:.1f} ms per chunk at batch 1) -> {eval_path}")
         raise SystemExit(0)
 
-    # Data: the whole low-dim dataset lives on the device; batches are gathered by index.
-    episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
-    windows = make_windows(data["episode_ends"], episodes, args.horizon, args.obs_steps - 1, args.action_steps - 1)
-    obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
-    action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
-    used_frames = torch.as_tensor(np.unique(windows), device=device)
-    normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
-                  "action": Normalizer.fit(action_all[used_frames]).to(device)}
-    obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
-    windows = torch.as_tensor(windows, device=device)
-    print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
-
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, betas=(0.95, 0.999),
                                   weight_decay=args.weight_decay)
 
-    def lr_lambda(step):  # linear warm-up, then cosine decay to 0 (Diffusion Policy)
-        if step < args.lr_warmup_steps:
-            return (step + 1) / (args.lr_warmup_steps + 1)
+    def lr_lambda(step):  # diffusers' "cosine" schedule, as Diffusion Policy trains: after `step` optimizer steps
+        if step < args.lr_warmup_steps:  # linear warm-up from 0 (the very first step has learning rate 0)
+            return step / max(1, args.lr_warmup_steps)
         progress = (step - args.lr_warmup_steps) / max(1, args.total_steps - args.lr_warmup_steps)
-        return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+        return max(0.0, 0.5 * (1 + math.cos(math.pi * progress)))  # then a half cosine down to 0
     lr_scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
     generator = torch.Generator(device=device).manual_seed(args.seed)  # batches, noise and steps all draw from this
 
     step, history = 0, []
     if ckpt is not None:
-        for key, value in ckpt["normalizer"].items():
-            if not (torch.equal(value["low"], normalizer[key].low.cpu())
-                    and torch.equal(value["high"], normalizer[key].high.cpu())):
-                fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
-                     f"the dataset and --max-train-episodes of the original run")
         try:
             model.load_state_dict(ckpt["model"])
             ema.load_state_dict(ckpt["ema"])
@@ -1216,7 +1255,13 @@ if __name__ == "__main__":
         optimizer.load_state_dict(ckpt["optimizer"])
         lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
         step = ckpt["step"]
-        generator.set_state(ckpt["rng"]["generator"])
+        saved_device = ckpt["rng"].get("generator_device", "cpu")
+        if saved_device == device.type:
+            generator.set_state(ckpt["rng"]["generator"])
+        else:  # a CUDA generator's state does not fit a CPU generator, nor the other way round: reseed it, by step
+            generator.manual_seed(args.seed + step)
+            tqdm.write(f"warning: {args.resume} was saved on {saved_device}, this run is on {device.type}: the batch "
+                       f"sampler is reseeded, so batches from step {step} on differ from an uninterrupted run")
         torch.set_rng_state(ckpt["rng"]["torch"])
         np.random.set_state(ckpt["rng"]["numpy"])
         random.setstate(ckpt["rng"]["python"])
@@ -1228,9 +1273,11 @@ if __name__ == "__main__":
     def checkpoint_payload():
         return {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
                 "lr_scheduler": lr_scheduler.state_dict(), "step": step,
-                "rng": {"generator": generator.get_state(), "torch": torch.get_rng_state(),
+                "rng": {"generator": generator.get_state(), "generator_device": device.type,
+                        "torch": torch.get_rng_state(),
                         "numpy": np.random.get_state(), "python": random.getstate()},
                 "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
+                "script": os.path.basename(__file__),
                 "args": {**asdict(args), "run_name": run_name}, "env_args": env_args, "num_parameters": n_params,
                 "train_seconds": train_seconds}
 
@@ -1273,8 +1320,7 @@ if __name__ == "__main__":
     bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True)
     while step < args.total_steps:
         batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
-        obs = obs_all[batch[:, :args.obs_steps]]  # (B, To, Do)
-        actions = action_all[batch]  # (B, H, Da)
+        obs, actions = window_tensors(batch, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
         loss = diffusion.loss(model, actions, obs, generator)
         if not torch.isfinite(loss):
             bar.close()
@@ -1285,7 +1331,7 @@ if __name__ == "__main__":
         optimizer.step()
         lr_scheduler.step()
         step += 1
-        decay = min(args.ema_max_decay, 1 - step ** -args.ema_power)  # 0 at the first step: a plain copy
+        decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy
         with torch.no_grad():
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1 - decay)
@@ -1303,7 +1349,7 @@ if __name__ == "__main__":
                 run_evaluation()
             except UserError as exc:
                 bar.close()
-                fail(f"{exc} at step {step}; lower --learning-rate ({kept_checkpoint()})")
+                fail(f"{exc} at step {step} ({kept_checkpoint()})")
     bar.close()
     summary = summarize(history)
     write_json(eval_path, {"evaluations": history, "summary": summary})

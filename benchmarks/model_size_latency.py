@@ -10,7 +10,8 @@ three alike:
 - the same loop at the evaluation batch (50 envs);
 - the time of one training step (forward, backward, AdamW) at each method's batch size and at a common one.
 
-    python benchmarks/model_size_latency.py                        # full measurement, writes docs/benchmarks.md
+    python benchmarks/model_size_latency.py                        # full measurement, prints the tables
+    python benchmarks/model_size_latency.py --markdown docs/benchmarks.md   # ... and rewrites the tracked doc
     python benchmarks/model_size_latency.py --repeats 1 --warmup 0 --configs pusht --out /tmp/x.json --markdown ""
 """
 import importlib.util
@@ -31,12 +32,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 # name -> {configuration: script}; the scripts hold the network classes and their default Args
 METHODS = {"DiT1dLnet": {"lift-ph": "dit1dlnet_robomimic", "pusht": "dit1dlnet_pusht"},
-           "UNet (Chi)": {"lift-ph": "diffusion_policy_unet", "pusht": "diffusion_policy_unet"},
-           "DiffusionBC (MLP sieve)": {"lift-ph": "diffusion_bc", "pusht": "diffusion_bc"}}
-# Low-dim configurations (each is a script's --env-id): observation size, action size, and the DDPM steps of the
+           "UNet (Chi)": {"lift-ph": "diffusion_policy_unet_robomimic", "pusht": "diffusion_policy_unet"},
+           "DiffusionBC (MLP sieve)": {"lift-ph": "diffusion_bc_robomimic", "pusht": "diffusion_bc"}}
+# Low-dim configurations (each is a script's --env-id): observation size, action size (absolute actions; on
+# robomimic DiffusionBC learns the 7-dim delta actions by default, Table A1's "Vel"), and the DDPM steps of the
 # equal-passes comparison (Table A1: 5 on Push-T, 50 otherwise). Each method's own default comes from its script:
 # DiffusionBC always takes 50, plus 8 Diffusion-X passes.
-CONFIGS = {"lift-ph": {"obs_dim": 19, "action_dim": 10, "diffusion_steps": 50},
+CONFIGS = {"lift-ph": {"obs_dim": 19, "action_dim": 10, "delta_action_dim": 7, "diffusion_steps": 50},
            "pusht": {"obs_dim": 20, "action_dim": 2, "diffusion_steps": 5}}
 # The paper's Table 4 (Lift-ph, RTX A6000): parameters (M) and inference time (s).
 PAPER_TABLE4 = {"UNet (Chi)": (68.913, 0.405), "DiffusionBC (MLP sieve)": (0.834, 0.062), "DiT1dLnet": (13.482, 0.203)}
@@ -60,8 +62,8 @@ class Args:
     """measure on the GPU if there is one"""
     out: str = "benchmarks/out/model_size_latency.json"
     """JSON results"""
-    markdown: str = "docs/benchmarks.md"
-    """Markdown table to (re)write; empty to skip"""
+    markdown: str = ""
+    """Markdown file to (re)write with the tables, e.g. docs/benchmarks.md; empty (the default): print them only"""
 
 
 def load_script(name):
@@ -77,10 +79,9 @@ class Method:
     def __init__(self, name, script, env_id, config, device):
         self.name, self.script, self.device = name, script, device
         defaults = script.Args(env_id=env_id)
-        if hasattr(script, "set_benchmark_defaults"):  # the baselines' defaults that depend on --env-id
-            script.set_benchmark_defaults(defaults)
         self.horizon, self.obs_steps = defaults.horizon, defaults.obs_steps
-        self.obs_dim, self.action_dim = config["obs_dim"], config["action_dim"]
+        delta = getattr(defaults, "action_space", "absolute") == "delta"
+        self.obs_dim, self.action_dim = config["obs_dim"], config["delta_action_dim" if delta else "action_dim"]
         is_dbc = hasattr(defaults, "extra_sample_steps")
         self.default_steps = defaults.diffusion_steps
         self.extra_steps = defaults.extra_sample_steps if is_dbc else 0
@@ -204,4 +205,6 @@ if __name__ == "__main__":
     if args.markdown:
         with open(args.markdown, "w") as f:
             f.write(markdown_table(results))
+    else:  # tracked docs change only when asked for
+        print(markdown_table(results))
     print(f"wrote {args.out}" + (f" and {args.markdown}" if args.markdown else ""))

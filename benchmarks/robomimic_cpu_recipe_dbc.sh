@@ -4,6 +4,6 @@
 # passes, Table A1), as in the Push-T CPU recipe. Pass --env-id and --dataset-path through.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-exec python diffusion_bc.py --exp-name diffusion_bc_robomimic_cpu \
+exec python diffusion_bc_robomimic.py --exp-name diffusion_bc_robomimic_cpu \
   --total-steps 10000 --eval-every 5000 --eval-episodes 50 --num-envs 10 \
   --num-threads 1 --save-model --keep-checkpoints "$@"

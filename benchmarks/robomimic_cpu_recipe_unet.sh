@@ -4,7 +4,7 @@
 # embeddings). Pass --env-id and --dataset-path through, as for the DiT1dLnet recipe.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-exec python diffusion_policy_unet.py --exp-name diffusion_policy_unet_robomimic_cpu \
+exec python diffusion_policy_unet_robomimic.py --exp-name diffusion_policy_unet_robomimic_cpu \
   --down-dims 32 64 128 --step-embed-dim 128 --obs-embed-dim 128 \
   --batch-size 64 --learning-rate 3e-4 --total-steps 10000 --eval-every 5000 --eval-episodes 50 --num-envs 10 \
   --num-threads 1 --save-model --keep-checkpoints "$@"

@@ -568,13 +568,18 @@ def generate(args: Args):
                 masks[f"{cls}_valid"] = [n for n in members if n in masks["valid"]]
         for k, v in masks.items():
             f.create_dataset(f"mask/{k}", data=np.array(v, dtype="S"))
-    os.replace(tmp, out)
-    print(f"kept {len(names)} / {attempts} attempts: expert success rate {len(names) / max(attempts, 1):.3f}, "
-          f"{total} samples, {elapsed:.1f} s -> {out}")
+    summary = (f"kept {len(names)} / {attempts} attempts: expert success rate {len(names) / max(attempts, 1):.3f}, "
+               f"{total} samples, {elapsed:.1f} s")
     if len(names) < args.num_demos:
-        print(f"error: only {len(names)} of {args.num_demos} demos succeeded within {attempts} attempts",
-              file=sys.stderr)
+        # A short dataset never lands where the training scripts look for data: it is kept beside it, named so.
+        partial = out.with_suffix(".partial.hdf5")
+        os.replace(tmp, partial)
+        print(f"{summary} -> {partial}")
+        print(f"error: only {len(names)} of {args.num_demos} demos succeeded within {attempts} attempts; the "
+              f"{len(names)} kept are in {partial}, not in {out}", file=sys.stderr)
         sys.exit(1)
+    os.replace(tmp, out)
+    print(f"{summary} -> {out}")
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -666,6 +671,9 @@ def validate(path: str):
                   f"max state deviation {dev:.2e} (qpos {dev_qpos:.2e})")
     print(f"replay success rate {ok / len(demos):.3f} ({ok}/{len(demos)}), "
           f"max state deviation {worst:.2e} (qpos {worst_qpos:.2e})")
+    if ok < len(demos):
+        raise DatasetError(f"{len(demos) - ok} of {len(demos)} demos no longer succeed when replayed: {path} does "
+                           f"not match this robosuite/MuJoCo, or it is damaged")
 
 
 def main():

@@ -7,11 +7,12 @@ from conftest import REPO
 
 
 def test_model_size_latency_smoke(tmp_path):
-    out, markdown = tmp_path / "latency.json", tmp_path / "benchmarks.md"
+    """Run from the repo root without --markdown: it prints its tables and leaves docs/benchmarks.md alone."""
+    out, doc = tmp_path / "latency.json", REPO / "docs" / "benchmarks.md"
+    before = doc.read_bytes()
     proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "model_size_latency.py"), "--repeats", "1",
                            "--warmup", "0", "--configs", "lift-ph", "--eval-batch", "2", "--train-batch", "4",
-                           "--threads", "1", "--out", str(out), "--markdown", str(markdown)],
-                          capture_output=True, text=True, timeout=600)
+                           "--threads", "1", "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     results = json.loads(out.read_text())
     assert results["machine"]["threads"] == 1
@@ -26,8 +27,8 @@ def test_model_size_latency_smoke(tmp_path):
     for row in rows.values():
         assert all(row[k] > 0 for k in ("infer_b1_default_ms", "infer_b1_equal_ms", "infer_batch_default_ms",
                                         "train_own_batch_ms", "train_common_batch_ms"))
-    text = markdown.read_text()
-    assert "| DiT1dLnet | 13.9" in text and "68.913" in text
+    assert "| DiT1dLnet | 13.9" in proc.stdout and "68.913" in proc.stdout
+    assert doc.read_bytes() == before
 
 
 def test_plot_learning_curves(tmp_path):

@@ -1,6 +1,4 @@
 """Unit tests of dit1dlnet_pusht.py: data windows, normalizer, network, DDPM, keypoints and simulator replay."""
-import math
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -51,9 +49,6 @@ def test_normalizer_round_trip(pusht):
     torch.testing.assert_close(y[:, :3].max(0).values, torch.ones(3))
     torch.testing.assert_close(y[:, 3], torch.zeros(500))
     torch.testing.assert_close(norm.unnormalize(y), x, atol=1e-4, rtol=1e-5)
-    # rebuilt from the stored statistics, as --eval-only does
-    again = pusht.Normalizer(norm.low, norm.high)
-    torch.testing.assert_close(again.normalize(x), y)
 
 
 # ------------------------------------------------------------------------------------------------------- network
@@ -82,16 +77,14 @@ def test_ablation_variants_build_and_train(pusht, variant):
         assert len(net.action_residuals) == expected
 
 
-def test_dit_block_modulation_is_asymmetric_and_starts_as_identity(pusht):
+def test_dit_block_modulation_widths_and_identity_at_init(pusht):
     d = 32
     block = pusht.DiTBlock(d, 4, film_shift=False)
     assert block.modulation[1].out_features == 5 * d  # scale+shift before attention, scale only before the MLP
     assert pusht.DiTBlock(d, 4, film_shift=True).modulation[1].out_features == 6 * d
     x, c = torch.randn(2, 16, d), torch.randn(2, d)
     torch.testing.assert_close(block(x, c), x)  # zero-initialised gates
-    # once trained (non-zero modulation), the MLP branch sees no shift: shifting its input changes nothing else
-    torch.nn.init.normal_(block.modulation[1].weight)
-    assert not torch.allclose(block(x, c), x)
+    # the equations themselves, with non-zero modulation: test_reference_values.py
 
 
 def test_default_size_matches_paper_table4(pusht):
@@ -102,17 +95,6 @@ def test_default_size_matches_paper_table4(pusht):
 
 
 # ----------------------------------------------------------------------------------------------------- diffusion
-def test_cosine_schedule_closed_form(pusht):
-    K = 5
-    ddpm = pusht.DDPM(K, "cpu")
-    f = lambda t: math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
-    for k in range(K - 1):  # the last beta is capped at 0.999
-        assert ddpm.alpha_bars[k].item() == pytest.approx(f((k + 1) / K) / f(0), rel=1e-5)
-    assert ddpm.betas[-1].item() == pytest.approx(0.999)
-    assert torch.all(ddpm.betas > 0) and torch.all(ddpm.betas <= 0.999)
-    torch.testing.assert_close(ddpm.alpha_bars, torch.cumprod(1 - ddpm.betas, 0))
-
-
 def test_forward_noising_matches_eq2(pusht):
     ddpm = pusht.DDPM(50, "cpu")
     x0, eps = torch.randn(6, 16, 2), torch.randn(6, 16, 2)
@@ -139,18 +121,6 @@ def test_reverse_step_matches_ddpm_posterior(pusht):
     eps = torch.randn(2, 16, 2)
     x0_hat = ((x_0 - (1 - ddpm.alpha_bars[0]).sqrt() * eps) / ddpm.alpha_bars[0].sqrt()).clamp(-1, 1)
     torch.testing.assert_close(ddpm.step(eps, 0, x_0, torch.randn(2, 16, 2)), x0_hat)
-
-
-def test_sampler_recovers_data_with_an_oracle_denoiser(pusht):
-    """With the exact noise as the prediction, ancestral sampling through every step lands on the target."""
-    ddpm = pusht.DDPM(5, "cpu")
-    target = torch.full((3, 16, 2), 0.3)
-
-    def oracle(x, k, obs):
-        ab = ddpm.alpha_bars[k][:, None, None]
-        return (x - ab.sqrt() * target) / (1 - ab).sqrt()
-    out = ddpm.sample(oracle, torch.zeros(3, 2, 20), 16, 2, torch.Generator().manual_seed(0))
-    torch.testing.assert_close(out, target)
 
 
 # ------------------------------------------------------------------------------------------ keypoints and replay

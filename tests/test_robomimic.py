@@ -2,34 +2,37 @@
 replay in robosuite against two generated Lift demos, and subprocess runs with tiny flags (train, save, resume,
 eval-only, bad input)."""
 import json
+import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import h5py  # required packages are imported, not importorskip-ed: a broken install fails loudly
 import numpy as np
 import pytest
+import robosuite
 import torch
 
 from conftest import NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, only_run_dir, run_script
 
-h5py = pytest.importorskip("h5py")
-pytest.importorskip("robosuite")
-
 SCRIPT = "dit1dlnet_robomimic"
-# Every script that takes the robomimic family: DiT1dLnet's own, and the two baselines behind --env-id.
-ROBOMIMIC_SCRIPTS = (SCRIPT, "diffusion_policy_unet", "diffusion_bc")
-NETWORK_NAME = {SCRIPT: "DiT1dLnet", "diffusion_policy_unet": "ConditionalUnet1D",
-                "diffusion_bc": "DiffusionBC (mlp-sieve)"}
+# Every script of the robomimic family: DiT1dLnet and the two baselines.
+ROBOMIMIC_SCRIPTS = (SCRIPT, "diffusion_policy_unet_robomimic", "diffusion_bc_robomimic")
+NETWORK_NAME = {SCRIPT: "DiT1dLnet", "diffusion_policy_unet_robomimic": "ConditionalUnet1D",
+                "diffusion_bc_robomimic": "DiffusionBCNet"}
 LIFT_KEYS = ["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
 # Tiny flags for every subprocess run: 4 steps, one 10-step episode, and each network as tiny as for Push-T, with
 # 3 DDPM steps (DiffusionBC's tiny flags set 5).
 TINY = ["--batch-size", "8", "--total-steps", "4", "--eval-every", "2", "--eval-episodes", "1", "--num-envs", "1",
         "--max-episode-steps", "10", "--num-threads", "1", "--log-every", "1"]
 TINY_NET = {SCRIPT: [*NET_TINY["dit1dlnet_pusht"], "--diffusion-steps", "3"],
-            "diffusion_policy_unet": [*NET_TINY["diffusion_policy_unet"], "--diffusion-steps", "3"],
-            "diffusion_bc": NET_TINY["diffusion_bc"]}
+            "diffusion_policy_unet_robomimic": [*NET_TINY["diffusion_policy_unet"], "--diffusion-steps", "3"],
+            "diffusion_bc_robomimic": NET_TINY["diffusion_bc"]}
 each_script = pytest.mark.parametrize("script", ROBOMIMIC_SCRIPTS)
+# policy action dims on Lift: [pos, rotation 6D, gripper], or DiffusionBC's default 7-dim delta actions
+ACTION_DIM = {SCRIPT: 10, "diffusion_policy_unet_robomimic": 10, "diffusion_bc_robomimic": 7}
+ACTION_SPACE = {SCRIPT: "absolute", "diffusion_policy_unet_robomimic": "absolute", "diffusion_bc_robomimic": "delta"}
 
 
 def run(args: list, cwd, tiny: bool = True, script: str = SCRIPT, **kwargs) -> subprocess.CompletedProcess:
@@ -214,7 +217,6 @@ def test_delta_conversion_matches_robosuites_delta_controller(rm):
     """delta_to_absolute_actions gives the world-frame target that robosuite's default controller (OSC_POSE, delta,
     base frame, as robomimic's datasets were recorded) computes from the same state and delta action: on Lift, and
     on TwoArmTransport, whose robot bases are turned by +-90 degrees. The deltas go beyond +-1 to cover clipping."""
-    import robosuite
     from robosuite.controllers import load_composite_controller_config
 
     for env_name, robots in (("Lift", "Panda"), ("TwoArmTransport", ["Panda", "Panda"])):
@@ -366,12 +368,55 @@ def test_a_killed_env_process_fails_its_episode_and_is_restarted(rm, lift_hdf5, 
         action = np.array([-0.1, 0.0, 1.0, np.pi, 0.0, 0.0, -1.0])  # gripper down, above the table
         replies = envs.step({0: action, 1: action}, set())
         assert replies[0]["error"] is None and replies[0]["obs"].shape == (19,)
-        assert "the env process died" in replies[1]["error"] and "--num-envs" in replies[1]["error"]
+        assert "the env process stopped" in replies[1]["error"] and "--num-envs" in replies[1]["error"]
         assert envs.procs[1].is_alive()
         replies = envs.reset({1: 100002}, set())
         assert replies[1]["error"] is None and replies[1]["obs"].shape == (19,)
     finally:
         envs.close()
+
+
+def test_a_hung_env_process_times_out_fails_its_episode_and_is_restarted(rm, lift_hdf5, monkeypatch):
+    """A worker that stops answering (here: stopped with SIGSTOP) is given up after REPLY_TIMEOUT_S, restarted, and
+    its episode fails, instead of hanging the training run."""
+    import signal
+
+    monkeypatch.syspath_prepend(str(REPO))
+    monkeypatch.setitem(sys.modules, SCRIPT, rm)
+    with h5py.File(lift_hdf5, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+    envs = rm.RobosuiteVectorEnv(2, env_args, LIFT_KEYS)
+    try:
+        assert envs.REPLY_TIMEOUT_S >= 60  # the default leaves a slow reset alone
+        envs.REPLY_TIMEOUT_S = 3
+        envs.reset({0: 100000, 1: 100001}, set())
+        hung = envs.procs[1]
+        os.kill(hung.pid, signal.SIGSTOP)
+        action = np.array([-0.1, 0.0, 1.0, np.pi, 0.0, 0.0, -1.0])
+        replies = envs.step({0: action, 1: action}, set())
+        assert replies[0]["error"] is None
+        assert "no reply within 3 s" in replies[1]["error"]
+        assert envs.procs[1] is not hung and envs.procs[1].is_alive()
+        hung.join(timeout=10)
+        assert not hung.is_alive()  # the stopped worker was killed, not left behind
+        replies = envs.reset({1: 100002}, set())
+        assert replies[1]["error"] is None and replies[1]["obs"].shape == (19,)
+    finally:
+        envs.close()
+
+
+def test_an_evaluation_where_every_episode_errors_fails_loudly(rm, monkeypatch):
+    """A systematic failure (here: an env that cannot be built) must not become a 0.0 success rate."""
+    monkeypatch.syspath_prepend(str(REPO))
+    monkeypatch.setitem(sys.modules, SCRIPT, rm)
+    args = rm.Args(eval_episodes=2, num_envs=2, max_episode_steps=5, horizon=4, obs_steps=2, action_steps=2,
+                   diffusion_steps=2)
+    env_args = {"env_name": "NoSuchRobosuiteEnv", "type": 1, "env_kwargs": {"robots": "Panda"}}
+    model = rm.DiT1dLnet(19, 10, 4, 2, d_model=32, n_heads=4, n_dit_blocks=1, n_res_blocks=1, n_groups=4)
+    normalizer = {"obs": rm.Normalizer(-torch.ones(19), torch.ones(19)),
+                  "action": rm.Normalizer(-torch.ones(10), torch.ones(10))}
+    with pytest.raises(rm.UserError, match="all 2 evaluation episodes ended in a simulator error"):
+        rm.evaluate(model, normalizer, rm.DDPM(2, "cpu"), env_args, args, torch.device("cpu"))
 
 
 # ------------------------------------------------------------------------------------------------------------ runs
@@ -380,7 +425,7 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, l
     flags = ["--env-id", "lift-ph", "--dataset-path", lift_hdf5, "--seed", "5", "--save-model"]
     proc = run(flags + ["--keep-checkpoints"], cwd=tmp_path, script=script)
     assert proc.returncode == 0, proc.stderr
-    assert f"{NETWORK_NAME[script]}: " in proc.stdout and "(obs 2x19, action 10, " in proc.stdout
+    assert f"{NETWORK_NAME[script]}: " in proc.stdout and f"(obs 2x19, action {ACTION_DIM[script]}, " in proc.stdout
     assert "summary: LAST score=" in proc.stdout
     run_dir = only_run_dir(tmp_path)
     assert run_dir.name.startswith(f"lift-ph__{script}__5__")
@@ -396,14 +441,14 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, l
     assert final["args"]["max_episode_steps"] == 10 and final["args"]["num_envs"] == 1
     for key in ("model", "ema", "optimizer", "lr_scheduler", "step", "rng", "normalizer", "args", "env_args"):
         assert key in final
-    # the normalizer statistics in the checkpoint are those of the training frames (10-dim policy actions), and
+    # the normalizer statistics in the checkpoint are those of the training frames (the policy's actions), and
     # rebuild the same scaling; DiffusionBC's windows hold the observations and then its one action
-    data = rm.load_robomimic_hdf5(str(lift_hdf5), "lift-ph", LIFT_KEYS)
+    data = rm.load_robomimic_hdf5(str(lift_hdf5), "lift-ph", LIFT_KEYS, ACTION_SPACE[script])
     saved_args = final["args"]
-    window = saved_args["horizon"] + (saved_args["obs_steps"] - 1 if script == "diffusion_bc" else 0)
+    window = saved_args["horizon"] + (saved_args["obs_steps"] - 1 if script == "diffusion_bc_robomimic" else 0)
     windows = rm.make_windows(data["episode_ends"], np.arange(2), window, saved_args["obs_steps"] - 1,
                               saved_args["action_steps"] - 1)
-    assert final["normalizer"]["action"]["low"].numel() == 10
+    assert final["normalizer"]["action"]["low"].numel() == ACTION_DIM[script]
     for key in ("obs", "action"):
         fitted = rm.Normalizer.fit(torch.as_tensor(data[key][np.unique(windows)]))
         saved = final["normalizer"][key]
@@ -438,6 +483,12 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, l
     assert eval_dir.name.startswith(f"lift-ph__{script}__")
     evaluated = json.loads((eval_dir / "eval.json").read_text())
     assert evaluated["evaluations"][0]["step"] == 4 and evaluated["evaluations"][0]["errors"] == {}
+    # eval-only reproduces the run's own last evaluation episode for episode, down to the final states, which
+    # tell two policies apart where 10-step episodes all fail: the step-2 and step-4 policies end elsewhere
+    final = [e["final_obs"] for e in report["evaluations"]]
     assert evaluated["evaluations"][0]["successes"] == report["evaluations"][-1]["successes"]
+    assert evaluated["evaluations"][0]["final_obs"] == final[-1]
+    assert len(final[-1]) == 1 and len(final[-1][0]) == 19
+    assert np.abs(np.array(final[0]) - np.array(final[1])).max() > 1e-6
     videos = list((eval_dir / "videos").glob("*.mp4")) if (eval_dir / "videos").exists() else []
     assert [v.name for v in videos] == ["episode_100000.mp4"] or "no offscreen renderer works" in proc.stderr

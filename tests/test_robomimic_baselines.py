@@ -1,114 +1,86 @@
-"""The robomimic family of the baselines (diffusion_policy_unet.py, diffusion_bc.py --env-id lift-ph ...): the
-defaults that depend on --env-id, that their robomimic code is the DiT1dLnet twin's, and the Table 4 configuration.
-Their subprocess runs on generated Lift demos are in test_robomimic.py, with DiT1dLnet's."""
-import ast
+"""The robomimic baselines (diffusion_policy_unet_robomimic.py, diffusion_bc_robomimic.py): their defaults,
+DiffusionBC's delta (velocity) actions, and the Table 4 configuration. That their shared code is the DiT1dLnet
+twin's is test_twins.py's job; their subprocess runs on generated Lift demos are in test_robomimic.py."""
+import json
 
+import h5py
+import numpy as np
 import pytest
 import torch
 
 from conftest import REPO, load_script
 
-pytest.importorskip("h5py")
-pytest.importorskip("robosuite")
-
-BASELINES = ("diffusion_policy_unet", "diffusion_bc")
+BASELINES = ("diffusion_policy_unet_robomimic", "diffusion_bc_robomimic")
 LIFT_KEYS = ["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
 
 
 @pytest.fixture(scope="module")
 def scripts():
-    return {name: load_script(name) for name in (*BASELINES, "dit1dlnet_robomimic")}
+    return {name: load_script(name) for name in (*BASELINES, "dit1dlnet_robomimic", "diffusion_policy_unet",
+                                                 "diffusion_bc")}
 
 
-# -------------------------------------------------------------------------------------------------- configuration
-@pytest.mark.parametrize("name", BASELINES)
-def test_defaults_follow_the_benchmark(scripts, name):
-    script = scripts[name]
-    unet = name == "diffusion_policy_unet"
-    expected = {"pusht": (50, 300, script.PUSHT_URL, 5 if unet else 50),
-                "lift-ph": (10, 400, script.ROBOMIMIC_URL, 50), "can-mh": (10, 500, script.ROBOMIMIC_URL, 50),
-                "transport-ph": (10, 700, script.ROBOMIMIC_URL, 50),
-                "tool_hang-ph": (10, 700, script.ROBOMIMIC_URL, 50)}
-    for env_id, values in expected.items():
-        args = script.Args(env_id=env_id)
-        script.check_args(args)
-        script.set_benchmark_defaults(args)
-        assert (args.num_envs, args.max_episode_steps, args.dataset_url, args.diffusion_steps) == values, env_id
-    # a flag the user passes is kept
-    args = script.Args(env_id="lift-ph", num_envs=3, max_episode_steps=12, dataset_url="http://x", diffusion_steps=7)
-    script.set_benchmark_defaults(args)
-    assert (args.num_envs, args.max_episode_steps, args.dataset_url, args.diffusion_steps) == (3, 12, "http://x", 7)
-    assert script.obs_keys_of(script.Args(env_id="lift-ph")) == LIFT_KEYS
-    for bad, fragment in ((dict(env_id="kitchen"), "--env-id kitchen"),
-                          (dict(env_id="pusht", obs_keys=["object"]), "--obs-keys"),
-                          (dict(env_id="lift-ph", obs_keys=[]), "--obs-keys"),
-                          (dict(env_id="lift-ph", max_episode_steps=0), "--max-episode-steps"),
-                          (dict(env_id="lift-ph", num_envs=0), "--num-envs")):
-        with pytest.raises(script.UserError, match=fragment):
-            script.check_args(script.Args(**bad))
+def test_defaults_are_table_a1(scripts):
+    """Table A1: 50 DDPM steps on robomimic and 5 for the UNet on Push-T; DiffusionBC takes 50 everywhere, batch 512,
+    lr 1e-3, one action, and velocity control ("Vel") on robomimic."""
+    unet, dbc = scripts["diffusion_policy_unet_robomimic"].Args(), scripts["diffusion_bc_robomimic"].Args()
+    assert (unet.env_id, unet.diffusion_steps, unet.horizon, unet.batch_size, unet.num_envs) == ("lift-ph", 50, 16,
+                                                                                                 256, 10)
+    assert (dbc.env_id, dbc.diffusion_steps, dbc.extra_sample_steps, dbc.horizon, dbc.action_steps) == ("lift-ph", 50,
+                                                                                                        8, 1, 1)
+    assert (dbc.batch_size, dbc.learning_rate, dbc.action_space) == (512, 1e-3, "delta")
+    assert scripts["diffusion_policy_unet"].Args().diffusion_steps == 5
+    assert scripts["diffusion_bc"].Args().diffusion_steps == 50
+    for name in BASELINES:
+        script = scripts[name]
+        assert script.max_episode_steps_of(script.Args(env_id="tool_hang-ph")) == 700
+        with pytest.raises(script.UserError, match="--env-id pusht"):
+            script.check_args(script.Args(env_id="pusht"))  # one family per script
 
 
-# The robomimic helpers of the baselines are copies of dit1dlnet_robomimic.py's, so that all three methods read the
-# same data and are evaluated by the same protocol. These must stay identical, line for line.
-SHARED = ("task_of", "max_episode_steps_of", "obs_keys_of", "obs_to_vector", "axis_angle_to_matrix",
-          "matrix_to_axis_angle", "matrix_to_rotation_6d", "rotation_6d_to_matrix", "env_to_policy_action",
-          "policy_to_env_action", "seed_env", "render_frame", "reset_to_demo", "RobosuiteVectorEnv",
-          "delta_to_absolute_actions", "data_roots", "dataset_relpath", "read_array", "select_episodes",
-          "make_windows", "Normalizer", "take_replies", "summarize")
-# ...and these, once the baselines' names for the twin's make_env, locate_dataset and download_dataset are mapped back
-RENAMED = {"make_robosuite_env": "make_env", "env_worker": "env_worker", "load_robomimic_hdf5": "load_robomimic_hdf5",
-           "locate_robomimic_dataset": "locate_dataset", "download_robomimic_dataset": "download_dataset"}
+def test_diffusion_bc_learns_the_recorded_delta_actions(scripts, lift_hdf5):
+    """--action-space delta (the default) reads the file's `actions` as they are, 7 dims; absolute reads the same
+    10-dim policy actions as DiT1dLnet."""
+    dbc, dit = scripts["diffusion_bc_robomimic"], scripts["dit1dlnet_robomimic"]
+    with h5py.File(lift_hdf5, "r") as f:
+        recorded = np.concatenate([f[f"data/demo_{i}/actions"][()] for i in range(2)])
+    delta = dbc.load_robomimic_hdf5(str(lift_hdf5), "lift-ph", LIFT_KEYS, "delta")
+    np.testing.assert_array_equal(delta["action"], recorded.astype(np.float32))
+    absolute = dbc.load_robomimic_hdf5(str(lift_hdf5), "lift-ph", LIFT_KEYS, "absolute")
+    np.testing.assert_array_equal(absolute["action"], dit.load_robomimic_hdf5(str(lift_hdf5), "lift-ph",
+                                                                              LIFT_KEYS)["action"])
+    assert absolute["action"].shape[1] == 10
+    data = dbc.load_dataset(dbc.Args(dataset_path=str(lift_hdf5)))
+    np.testing.assert_array_equal(data["action"], delta["action"])
 
 
-def definitions(name: str) -> dict:
-    """Top-level function and class name -> its source text, read from the script."""
-    text = (REPO / f"{name}.py").read_text()
-    return {node.name: ast.get_source_segment(text, node) for node in ast.parse(text).body
-            if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
-
-
-def body(source: str) -> str:
-    """The source without its def line, with the baselines' names mapped back to the twin's."""
-    source = source[source.index(":\n") + 2:]
-    for new, old in RENAMED.items():
-        source = source.replace(new, old)
-    return source
-
-
-@pytest.mark.parametrize("name", BASELINES)
-def test_robomimic_code_is_the_dit1dlnet_twins(scripts, name):
-    script, twin = scripts[name], scripts["dit1dlnet_robomimic"]
-    assert script.TASKS == twin.TASKS and script.ENV_IDS == twin.ENV_IDS
-    assert script.ROBOMIMIC_URL == twin.Args().dataset_url
-    assert (script.DELTA_POS_SCALE, script.DELTA_ROT_SCALE) == (twin.DELTA_POS_SCALE, twin.DELTA_ROT_SCALE)
-    ours, theirs = definitions(name), definitions("dit1dlnet_robomimic")
-    for attr in SHARED:
-        assert ours[attr] == theirs[attr], attr
-    for new, old in RENAMED.items():
-        assert body(ours[new]) == body(theirs[old]), new
-    evaluation, twin_evaluation = body(ours["evaluate_robomimic"]), body(theirs["evaluate"])
-    # the baselines point to their Push-T evaluation's timeline instead of drawing it again
-    twin_evaluation = twin_evaluation.replace(timeline(twin_evaluation), POINTER)
-    if name == "diffusion_bc":  # its one-step window starts at the newest observation, and it adds Diffusion-X
-        evaluation = (evaluation.replace(", generator, args.extra_sample_steps)", ", generator)")
-                      .replace("chunk[:, :args.action_steps]",
-                               "chunk[:, args.obs_steps - 1:args.obs_steps - 1 + args.action_steps]"))
-    # after the docstring's first paragraph, which names the simulator
-    assert evaluation[evaluation.index("\n\n"):] == twin_evaluation[twin_evaluation.index("\n\n"):]
-
-
-POINTER = "    Replanning works as in `evaluate_pusht`, whose docstring draws the timeline.\n"
-
-
-def timeline(docstring: str) -> str:
-    """The part of an evaluation docstring that draws the receding-horizon timeline."""
-    end = "repeated to fill the history, as the training windows repeat the first frame.\n"
-    return docstring[docstring.index("    Each replanning step"):docstring.index(end) + len(end)]
+def test_delta_env_replays_the_recorded_delta_actions(scripts, lift_hdf5):
+    """The env DiffusionBC is evaluated in (robosuite's default delta controller) takes the file's delta actions to
+    the recorded states and to success: the velocity-control twin of test_observation_and_replay_in_robosuite."""
+    dbc = scripts["diffusion_bc_robomimic"]
+    with h5py.File(lift_hdf5, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        demo = f["data/demo_0"]
+        states, actions, model_file = demo["states"][()], demo["actions"][()], demo.attrs["model_file"]
+    env = dbc.make_env(env_args, action_space="delta")
+    try:
+        assert env.robots[0].part_controllers["right"].input_type == "delta"
+        dbc.reset_to_demo(env, model_file, states[0])
+        worst = 0.0
+        for t, action in enumerate(actions):
+            env.step(action)
+            if t + 1 < len(states):
+                qpos = env.sim.get_state().flatten()[1:1 + env.sim.model.nq]
+                worst = max(worst, np.abs(qpos - states[t + 1, 1:1 + env.sim.model.nq]).max())
+        assert env._check_success()
+        assert worst < 1e-2, worst
+    finally:
+        env.close()
 
 
 def test_table4_lift_ph_configuration_is_what_the_scripts_build(scripts, lift_hdf5):
     """benchmarks/model_size_latency.py's Lift-ph rows: the networks each script builds for --env-id lift-ph from a
-    real Lift file (obs 19, action 10), with the same DDPM steps."""
+    real Lift file (obs 19; action 10, or DiffusionBC's 7 delta dims), with the same DDPM steps."""
     bench = load_script("model_size_latency", REPO / "benchmarks" / "model_size_latency.py")
     config = bench.CONFIGS["lift-ph"]
     for method, per_config in bench.METHODS.items():
@@ -116,11 +88,10 @@ def test_table4_lift_ph_configuration_is_what_the_scripts_build(scripts, lift_hd
         measured = bench.Method(method, script, "lift-ph", config, torch.device("cpu"))
         args = script.Args(env_id="lift-ph", dataset_path=str(lift_hdf5))
         script.check_args(args)
-        if hasattr(script, "set_benchmark_defaults"):
-            script.set_benchmark_defaults(args)
         data = script.load_dataset(args)
         obs_dim, action_dim = script.dims_of(data, None)
-        assert (obs_dim, action_dim) == (config["obs_dim"], config["action_dim"]) == (19, 10)
+        assert (obs_dim, action_dim) == (measured.obs_dim, measured.action_dim)
+        assert (obs_dim, action_dim) == ((19, 7) if "DiffusionBC" in method else (19, 10))
         built = script.build_model(args, obs_dim, action_dim)
         assert measured.params == sum(p.numel() for p in built.parameters()), method
         assert measured.default_steps == args.diffusion_steps == 50, method

@@ -7,11 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
-
-h5py = pytest.importorskip("h5py")
-pytest.importorskip("robosuite")
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "generate_robomimic_demos.py"
@@ -78,6 +76,35 @@ def test_validate_replays_to_success(lift_file):
     proc = run("--validate", lift_file)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "replay success rate 1.000 (2/2)" in proc.stdout, proc.stdout
+
+
+def test_validate_fails_when_a_replay_fails(lift_file, tmp_path):
+    """A file whose recorded actions no longer reach success (here: demo_1's gripper never closes) exits non-zero."""
+    broken = tmp_path / "broken.hdf5"
+    shutil.copy(lift_file, broken)
+    with h5py.File(broken, "a") as f:
+        actions = f["data/demo_1/actions_abs"]
+        damaged = actions[()]
+        damaged[:, 6] = -1.0  # gripper open throughout
+        actions[...] = damaged
+    proc = run("--validate", broken)
+    assert proc.returncode != 0, proc.stdout
+    assert "replay success rate 0.500 (1/2)" in proc.stdout, proc.stdout
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "1 of 2 demos no longer succeed" in errors[0], proc.stderr
+
+
+def test_a_short_dataset_is_not_put_where_the_scripts_look(tmp_path):
+    """Fewer successful demos than --num-demos: exit 1, and the file lands beside the requested path as
+    *.partial.hdf5, so that a training script never picks up the short dataset by itself."""
+    out = tmp_path / "lift" / "ph" / "low_dim_v15.hdf5"
+    proc = run("--task", "lift", "--num-demos", "3", "--max-attempts", "1", "--out", out)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert not out.exists()
+    partial = out.with_suffix(".partial.hdf5")
+    with h5py.File(partial, "r") as f:
+        assert len([k for k in f["data"] if k.startswith("demo_")]) == 1
+    assert "only 1 of 3 demos succeeded" in proc.stderr and str(partial) in proc.stderr
 
 
 def test_same_seed_same_file(lift_file, tmp_path):

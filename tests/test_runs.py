@@ -9,11 +9,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import REPO, SCRIPTS, assert_clean_error, assert_same_weights, only_run_dir, run_script
+from conftest import REPO, SCRIPTS, assert_clean_error, assert_same_weights, load_script, only_run_dir, run_script
 
 each_script = pytest.mark.parametrize("script", SCRIPTS)
 NETWORK_NAME = {"dit1dlnet_pusht": "DiT1dLnet", "diffusion_policy_unet": "ConditionalUnet1D",
-                "diffusion_bc": "DiffusionBC (mlp-sieve)"}
+                "diffusion_bc": "DiffusionBCNet"}
 
 
 def tensorboard_scalars(run_dir: Path, tag: str):
@@ -250,3 +250,89 @@ def test_nan_loss_stops_without_touching_the_checkpoint(script, pusht_zarr, tmp_
     proc = run_script(script, flags + ["--resume", tmp_path / "poisoned.pt"], cwd=tmp_path)
     assert_clean_error(proc, "the loss became nan at step 3", "last good checkpoint, step 2")
     assert ((run_dir / "checkpoint.pt").read_bytes(), (run_dir / "eval.json").read_text()) == before
+
+
+def folder_snapshot(folder: Path) -> dict:
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@each_script
+def test_resume_on_different_data_stops_before_writing_anything(script, pusht_zarr, tmp_path):
+    """The README's promise: bad input stops before anything is written, TensorBoard events file included."""
+    proc = run_script(script, ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "2"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    run_dir = only_run_dir(tmp_path)
+    before = folder_snapshot(run_dir)
+    proc = run_script(script, ["--dataset-path", pusht_zarr, "--resume", run_dir / "checkpoint.pt", "--total-steps",
+                               "4", "--max-train-episodes", "2"], cwd=tmp_path)
+    assert_clean_error(proc, "trained on different data")
+    assert folder_snapshot(run_dir) == before
+    assert len(list((tmp_path / "runs").iterdir())) == 1
+
+
+def test_eval_only_with_another_scripts_checkpoint_is_one_line(pusht_zarr, tmp_path):
+    proc = run_script("diffusion_policy_unet", ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "1"],
+                      cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    ckpt = only_run_dir(tmp_path) / "checkpoint.pt"
+    for script in ("dit1dlnet_pusht", "diffusion_bc"):
+        proc = run_script(script, ["--eval-only", "--checkpoint", ckpt], cwd=tmp_path, tiny=False)
+        assert_clean_error(proc, "written by diffusion_policy_unet.py", f"not {script}.py")
+        proc = run_script(script, ["--dataset-path", pusht_zarr, "--resume", ckpt], cwd=tmp_path)
+        assert_clean_error(proc, "written by diffusion_policy_unet.py")
+
+
+def test_a_checkpoint_saved_on_a_gpu_resumes_on_a_cpu(pusht_zarr, tmp_path):
+    """A CUDA generator's state (16 bytes: seed and offset) cannot be loaded into a CPU generator: the resumed run
+    reseeds its batch sampler, says so, and trains on. The checkpoint is made to look like a GPU one."""
+    script = "dit1dlnet_pusht"
+    flags = ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "4", "--eval-every", "2"]
+    proc = run_script(script, flags + ["--total-steps", "2"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    run_dir = only_run_dir(tmp_path)
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert ckpt["rng"]["generator_device"] == "cpu"
+    ckpt["rng"]["generator"] = torch.zeros(16, dtype=torch.uint8)  # the layout of a CUDA generator's state
+    ckpt["rng"]["generator_device"] = "cuda"
+    torch.save(ckpt, tmp_path / "from_gpu.pt")
+    proc = run_script(script, flags + ["--resume", tmp_path / "from_gpu.pt"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "was saved on cuda, this run is on cpu" in proc.stderr + proc.stdout
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"] == 4
+
+
+@each_script
+def test_ema_and_learning_rate_schedule_step_by_step(script, pusht_zarr, tmp_path):
+    """Diffusion Policy's recipe, from the checkpoints of every step: diffusers' cosine schedule with warm-up (lr
+    factor n / warmup after n steps, then 0.5 (1 + cos(pi progress))), so the first step runs at lr 0; and the
+    EMAModel decay, 0 at updates 1 and 2, then 1 - (n - 1)^-0.75."""
+    lr = 0.01
+    proc = run_script(script, ["--dataset-path", pusht_zarr, "--seed", "3", "--total-steps", "4", "--eval-every", "1",
+                               "--eval-episodes", "1", "--num-envs", "1", "--max-episode-steps", "8",
+                               "--learning-rate", lr, "--lr-warmup-steps", "2", "--save-model",
+                               "--keep-checkpoints"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    run_dir = only_run_dir(tmp_path)
+    ckpts = {n: torch.load(run_dir / f"checkpoint_{n}.pt", weights_only=False) for n in range(1, 5)}
+    for n, factor in {1: 0.5, 2: 1.0, 3: 0.5, 4: 0.0}.items():  # warm-up 2 of 4 steps
+        assert ckpts[n]["lr_scheduler"]["_last_lr"][0] == pytest.approx(lr * factor, abs=1e-12), n
+    # step 1 ran at lr 0: the weights are still the initial ones (the same seed builds them again here); buffers
+    # (DiffusionBC's BatchNorm statistics) move with every forward pass, and the EMA copies them
+    module = load_script(script)
+    args = module.Args(**{k: v for k, v in ckpts[1]["args"].items() if k != "run_name"})
+    torch.manual_seed(args.seed)
+    model = module.build_model(args, 20, 2)
+    params = [name for name, _ in model.named_parameters()]
+    initial = model.state_dict()
+    assert all(torch.equal(initial[k], ckpts[1]["model"][k]) for k in params)
+    assert any(not torch.equal(initial[k], ckpts[2]["model"][k]) for k in params)
+    decay = {1: 0.0, 2: 0.0, 3: 1 - 2 ** -0.75, 4: 1 - 3 ** -0.75}
+    for name in ckpts[1]["ema"]:
+        if name not in params:
+            assert all(torch.equal(ckpts[n]["ema"][name], ckpts[n]["model"][name]) for n in ckpts), name
+            continue
+        expected = ckpts[1]["model"][name]
+        torch.testing.assert_close(ckpts[1]["ema"][name], expected, rtol=0, atol=0)
+        for n in range(2, 5):
+            expected = decay[n] * expected + (1 - decay[n]) * ckpts[n]["model"][name]
+            torch.testing.assert_close(ckpts[n]["ema"][name], expected, rtol=1e-5, atol=1e-7)

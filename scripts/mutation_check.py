@@ -1,0 +1,161 @@
+"""Mutation check of the test suite: plant one realistic one-line bug at a time and see whether the tests catch it.
+
+Each mutant replaces one line of code in every script that holds it (a bug made consistently in all twins, so that
+the twin test cannot be what catches it), in a scratch copy of the repository, then runs the test files that
+should notice, without tests/test_twins.py. The twin test's own check, that a one-token change in any one copy
+fails it, is test_twins.test_a_one_token_change_in_any_compared_definition_of_any_script_fails_the_test.
+
+    python scripts/mutation_check.py                 # every mutant; prints a Markdown table
+    python scripts/mutation_check.py --only 3 7      # some of them
+"""
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List
+
+import tyro
+
+REPO = Path(__file__).resolve().parents[1]
+PUSHT = ["dit1dlnet_pusht.py", "diffusion_policy_unet.py", "diffusion_bc.py"]
+ROBOMIMIC = ["dit1dlnet_robomimic.py", "diffusion_policy_unet_robomimic.py", "diffusion_bc_robomimic.py"]
+FAST = ["tests/test_reference_values.py", "tests/test_pusht_units.py", "tests/test_baselines_units.py"]
+LEARN = ["tests/test_learning.py"]
+EMA = ["tests/test_runs.py::test_ema_and_learning_rate_schedule_step_by_step"]
+
+# (what breaks, files, old line, new line, tests to run)
+MUTANTS = [
+    ("evaluate executes the 8 actions from the oldest observation", PUSHT,
+     "for action in chunk[:, args.obs_steps - 1:args.obs_steps - 1 + args.action_steps].transpose(1, 0, 2):",
+     "for action in chunk[:, :args.action_steps].transpose(1, 0, 2):", FAST),
+    ("observation history shifted the wrong way", PUSHT,
+     "history = np.concatenate([history[:, 1:], state_to_obs(state, args.obs_type)[:, None]], axis=1)",
+     "history = np.concatenate([state_to_obs(state, args.obs_type)[:, None], history[:, :-1]], axis=1)", FAST),
+    ("training windows padded by obs_steps, not obs_steps - 1, before an episode", PUSHT,
+     "return make_windows(episode_ends, episodes, args.horizon, args.obs_steps - 1, args.action_steps - 1)",
+     "return make_windows(episode_ends, episodes, args.horizon, args.obs_steps, args.action_steps - 1)", FAST),
+    ("training windows not padded after an episode", PUSHT,
+     "return make_windows(episode_ends, episodes, args.horizon, args.obs_steps - 1, args.action_steps - 1)",
+     "return make_windows(episode_ends, episodes, args.horizon, args.obs_steps - 1, 0)", FAST),
+    ("window padding repeats the wrong edge frame", PUSHT,
+     "frames = np.clip(first[:, None] + np.arange(horizon)[None, :], 0, length - 1)  # (W, horizon)",
+     "frames = np.clip(first[:, None] + np.arange(horizon)[None, :], 0, length)  # (W, horizon)", FAST),
+    ("batch observations taken one frame late", PUSHT,
+     "return obs_all[frames[:, :args.obs_steps]], action_all[frames]",
+     "return obs_all[frames[:, 1:args.obs_steps + 1]], action_all[frames]", FAST),
+    ("EMA decay one update ahead of Diffusion Policy's", PUSHT,
+     "decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy",
+     "decay = min(args.ema_max_decay, 1 - max(step, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy", EMA),
+    ("learning-rate warm-up off by one step", PUSHT,
+     "return step / max(1, args.lr_warmup_steps)", "return (step + 1) / max(1, args.lr_warmup_steps)", EMA),
+    ("MAX over every evaluation, not the last 10", PUSHT,
+     "last, window = history[-1], history[-10:]", "last, window = history[-1], history", FAST),
+    ("DiT block shifts the MLP input too", ["dit1dlnet_pusht.py"],
+     "h = self.norm2(x) * (1 + scale2)", "h = self.norm2(x) * (1 + scale2) + shift1", FAST),
+    ("DiT block swaps the attention scale and shift", ["dit1dlnet_pusht.py"],
+     "scale1, shift1, gate1, scale2, gate2 = mod[:5]", "shift1, scale1, gate1, scale2, gate2 = mod[:5]", FAST),
+    ("triple residual reduced to the last stage", ["dit1dlnet_pusht.py"],
+     'used = {"triple": widths, "single": widths[-1:], "none": []}[residual]',
+     'used = {"triple": widths[-1:], "single": widths[-1:], "none": []}[residual]', FAST),
+    ("the condition drops the diffusion step", ["dit1dlnet_pusht.py"],
+     "c = self.obs_mlp(obs.flatten(1)) + self.step_mlp(k)  # (B, d)", "c = self.obs_mlp(obs.flatten(1))  # (B, d)",
+     FAST + LEARN),
+    ("UNet skip connections dropped", ["diffusion_policy_unet.py"],
+     "x = torch.cat([x, skips.pop()], dim=1)  # (B, 2w, T)", "x = torch.cat([x, x], dim=1)  # (B, 2w, T)",
+     FAST + LEARN),
+    ("cosine schedule offset wrong", PUSHT,
+     "return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2", "return math.cos((t + 0.008) * math.pi / 2) ** 2",
+     FAST),
+    ("sampler skips the clip of the x0 estimate", PUSHT,
+     "x0 = ((x_k - (1 - self.alpha_bars[k]).sqrt() * eps) / self.alpha_bars[k].sqrt()).clamp(-1, 1)",
+     "x0 = ((x_k - (1 - self.alpha_bars[k]).sqrt() * eps) / self.alpha_bars[k].sqrt())", FAST),
+    ("posterior coefficients swapped", PUSHT,
+     "mean = self.coef_x0[k] * x0 + self.coef_xk[k] * x_k", "mean = self.coef_xk[k] * x0 + self.coef_x0[k] * x_k",
+     FAST),
+    ("noise added at the last step too", PUSHT,
+     "return mean + self.variance[k].sqrt() * noise if k > 0 else mean",
+     "return mean + self.variance[k].sqrt() * noise", FAST),
+    ("loss regresses x0 instead of the noise", PUSHT,
+     "return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs), noise)",
+     "return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs), x0)", LEARN),
+    ("normalizer maps to [0, 2] instead of [-1, 1]", PUSHT,
+     "offset = torch.where(constant, -low, -1.0 - scale * low)", "offset = torch.where(constant, -low, -scale * low)",
+     FAST),
+    ("Diffusion Policy's test-state angle drawn uniformly", ["dit1dlnet_pusht.py", "diffusion_policy_unet.py",
+                                                           "diffusion_bc.py"],
+     "return np.array(agent + block + [rs.randn() * 2 * np.pi - np.pi], dtype=np.float64)",
+     "return np.array(agent + block + [rs.uniform(-np.pi, np.pi)], dtype=np.float64)", FAST),
+    ("single-state protocol seeded by --eval-seed, not the training seed", PUSHT,
+     "return np.repeat(cleandiffuser_initial_state(args.seed)[None], args.eval_episodes, axis=0)",
+     "return np.repeat(cleandiffuser_initial_state(args.eval_seed)[None], args.eval_episodes, axis=0)", FAST),
+    ("episodes not reset to their drawn initial states", PUSHT,
+     'state[i] = envs.envs[i].reset(options={"reset_to_state": states[first + i]})[0]', "pass", FAST),
+    ("DiffusionBC executes the oldest prediction", ["diffusion_bc.py"],
+     "return obs_all[frames[:, :args.obs_steps]], action_all[frames[:, args.obs_steps - 1:]]",
+     "return obs_all[frames[:, :args.obs_steps]], action_all[frames[:, :args.horizon]]", FAST),
+    ("robomimic policy action converted with the wrong rotation columns", ROBOMIMIC,
+     "return np.concatenate([matrix[..., :, 0], matrix[..., :, 1]], axis=-1)",
+     "return np.concatenate([matrix[..., 0, :], matrix[..., 1, :]], axis=-1)", ["tests/test_robomimic.py"]),
+    ("robomimic: a solved task does not end the episode", ROBOMIMIC,
+     "            success[i] = done[i] = True", "            success[i] = True", ["tests/test_robomimic.py"]),
+    ("DiffusionBC on robomimic defaults to absolute actions", ["diffusion_bc_robomimic.py"],
+     'action_space: Literal["delta", "absolute"] = "delta"', 'action_space: Literal["delta", "absolute"] = "absolute"',
+     ["tests/test_robomimic_baselines.py"]),
+]
+
+
+@dataclass
+class Args:
+    only: List[int] = field(default_factory=list)
+    """mutant numbers to run (default: all)"""
+    timeout: int = 900
+    """seconds per mutant"""
+
+
+def run_tests(root: Path, tests: list, timeout: int) -> tuple:
+    start = time.time()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
+                              cwd=root, capture_output=True, text=True, timeout=timeout)
+        code = proc.returncode
+        tail = (proc.stdout.strip().splitlines() or [""])[-1]
+    except subprocess.TimeoutExpired:
+        code, tail = -1, "timeout"
+    return code, tail, time.time() - start
+
+
+def main():
+    args = tyro.cli(Args)
+    chosen = [i for i in range(1, len(MUTANTS) + 1) if not args.only or i in args.only]
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "repo"
+        files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+        files += subprocess.run(["git", "ls-files", "--others", "--exclude-standard"], cwd=REPO, capture_output=True,
+                                text=True, check=True).stdout.split()
+        for name in files:
+            (root / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(REPO / name, root / name)
+        rows = []
+        for i in chosen:
+            what, targets, old, new, tests = MUTANTS[i - 1]
+            originals = {t: (root / t).read_text() for t in targets}
+            for target, text in originals.items():
+                if text.count(old) != 1:
+                    sys.exit(f"mutant {i}: the line is not in {target} exactly once: {old}")
+                (root / target).write_text(text.replace(old, new))
+            code, tail, seconds = run_tests(root, tests, args.timeout)
+            for target, text in originals.items():
+                (root / target).write_text(text)
+            verdict = "caught" if code not in (0, 5) else "SURVIVED"
+            rows.append((i, what, ", ".join(targets), " ".join(Path(t).name for t in tests), verdict, tail, seconds))
+            print(f"{i:2d} {verdict:8s} {seconds:6.1f} s  {what}  [{tail}]", flush=True)
+    print("\n| # | bug (one line, in every copy) | files | tests run | result |\n|---|---|---|---|---|")
+    for i, what, targets, tests, verdict, tail, _ in rows:
+        print(f"| {i} | {what} | {targets} | {tests} | {verdict} |")
+
+
+if __name__ == "__main__":
+    main()
