@@ -74,6 +74,7 @@ if __name__ == "__main__":
         budget = max(within, key=lambda e: e["score"]) if within else None
         label = args.labels[index] if args.labels else os.path.basename(run.rstrip("/"))
         print(f"| {label} | {steps[-1]} | {train[-1] / 60:.1f} | {steps[-1] / train[-1]:.1f} | "
-              f"{statistics.median(eval_seconds):.1f} | {statistics.median(e['inference_ms_batch1'] for e in evaluations):.1f} | "
+              f"{statistics.median(eval_seconds):.1f} | "
+              f"{statistics.median(e['inference_ms_batch1'] for e in evaluations):.1f} | "
               f"{last['score']:.3f} / {last['success_rate']:.2f} | {best_score:.3f} / {best_success:.2f} | "
               + (f"{budget['score']:.3f} / {budget['success_rate']:.2f} ({budget['step']})" if budget else "-") + " |")

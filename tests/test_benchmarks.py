@@ -3,6 +3,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from conftest import REPO
 
 
@@ -42,3 +44,35 @@ def test_plot_learning_curves(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the same label twice: two seeds of one method, drawn as a mean with a band
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "plot_learning_curves.py"), str(tmp_path / "a"),
+                           str(tmp_path / "b"), "--labels", "A", "A", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_results_table_takes_last_and_the_best_of_the_last_10_then_mean_and_std_over_seeds(tmp_path):
+    """Two seeds of 12 evaluations each. Seed 0's best score (step 1) lies outside its last 10; the mean and the
+    sample standard deviation over the seeds are written out by hand."""
+    runs = {0: ([0.99, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.5, 0.4, 0.3, 0.6], [0.9] + [0.1] * 10 + [0.2]),
+            1: ([0.1] * 11 + [0.8], [0.0] * 5 + [0.5] + [0.0] * 6)}
+    folders = []
+    for seed, (scores, rates) in runs.items():
+        folder = tmp_path / f"pusht__evidence_x__{seed}__123"
+        folder.mkdir()
+        evaluations = [{"step": 100 * (i + 1), "score": s, "success_rate": r, "eval_states": "dp"}
+                       for i, (s, r) in enumerate(zip(scores, rates))]
+        (folder / "eval.json").write_text(json.dumps({"evaluations": evaluations}))
+        folders.append(str(folder))
+    out = tmp_path / "table.json"
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "results_table.py"), *folders, "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    [row] = json.loads(out.read_text())
+    assert (row["env_id"], row["exp_name"], row["seeds"], row["protocols"]) == ("pusht", "evidence_x", [0, 1], ["dp"])
+    # LAST: 0.6 and 0.8; MAX score: 0.8 (not 0.99) and 0.8; MAX success: 0.2 (not 0.9) and 0.5
+    for metric, (mean, std) in {"last_score": (0.7, 0.1414213562), "max_score": (0.8, 0.0),
+                                "last_success_rate": (0.1, 0.1414213562), "max_success_rate": (0.35, 0.2121320344)
+                                }.items():
+        assert row[metric][0] == pytest.approx(mean) and row[metric][1] == pytest.approx(std), metric
+    assert "| pusht | evidence_x | 0, 1 | dp | 12 | 0.700 ± 0.141 |" in proc.stdout

@@ -1,0 +1,95 @@
+"""Aggregate runs the paper's way: per run LAST = the final evaluation and MAX = the best of the last 10
+evaluations (score and success rate separately), then mean ± standard deviation over the seeds of each method.
+
+A run is a folder runs/<env_id>__<exp_name>__<seed>__<time>/ (or a copy under docs/runs/) holding eval.json; runs
+with the same env_id and exp_name are seeds of one method. LAST and MAX are recomputed here from the evaluations,
+not read from the summary the run wrote.
+
+    python benchmarks/results_table.py                                   # every run kept under docs/runs/
+    python benchmarks/results_table.py runs/pusht__evidence_* --out /tmp/results.json
+"""
+import glob
+import json
+import os
+import statistics
+import sys
+from dataclasses import dataclass, field
+from typing import List, Optional
+
+import tyro
+
+
+@dataclass
+class Args:
+    runs: tyro.conf.Positional[List[str]] = field(default_factory=list)
+    """run folders (default: docs/runs/*)"""
+    out: Optional[str] = None
+    """also write the table as JSON here"""
+    window: int = 10
+    """MAX is the best of this many final evaluations (the paper: 10)"""
+
+
+def last_and_max(evaluations: list, window: int = 10) -> dict:
+    evaluations = sorted(evaluations, key=lambda e: e["step"])
+    last, recent = evaluations[-1], evaluations[-window:]
+    return {"last_step": last["step"], "evaluations": len(evaluations),
+            "last_score": last["score"], "last_success_rate": last["success_rate"],
+            "max_score": max(e["score"] for e in recent), "max_success_rate": max(e["success_rate"] for e in recent)}
+
+
+def mean_std(values: list) -> tuple:
+    """Mean and sample standard deviation (n - 1; 0 for a single seed)."""
+    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else 0.0)
+
+
+def aggregate(runs: List[str], window: int = 10) -> dict:
+    """{(env_id, exp_name): {"seeds": [...], "runs": [...], "protocols": [...], metric: (mean, std)}}"""
+    groups = {}
+    for run in runs:
+        name = os.path.basename(os.path.normpath(run))
+        parts = name.split("__")
+        if len(parts) < 4:
+            raise ValueError(f"{run} is not named <env_id>__<exp_name>__<seed>__<time>")
+        env_id, exp_name, seed = parts[0], parts[1], int(parts[2])
+        with open(os.path.join(run, "eval.json")) as f:
+            evaluations = json.load(f)["evaluations"]
+        group = groups.setdefault((env_id, exp_name), {"seeds": [], "runs": [], "protocols": set(), "per_run": []})
+        group["seeds"].append(seed)
+        group["runs"].append(name)
+        group["protocols"].update(e.get("eval_states", "gym" if env_id == "pusht" else "-") for e in evaluations)
+        group["per_run"].append(last_and_max(evaluations, window))
+    for group in groups.values():
+        for metric in ("last_score", "last_success_rate", "max_score", "max_success_rate"):
+            group[metric] = mean_std([r[metric] for r in group["per_run"]])
+        group["protocols"] = sorted(group["protocols"])
+    return groups
+
+
+def markdown(groups: dict) -> str:
+    lines = ["| benchmark | method (exp_name) | seeds | protocol | evaluations | LAST score | LAST success | MAX score "
+             "| MAX success |", "|---|---|---|---|---|---|---|---|---|"]
+    for (env_id, exp_name), g in sorted(groups.items()):
+        cells = [f"{g[m][0]:.3f} ± {g[m][1]:.3f}" for m in ("last_score", "last_success_rate", "max_score",
+                                                             "max_success_rate")]
+        evaluations = sorted({r["evaluations"] for r in g["per_run"]})
+        lines.append(f"| {env_id} | {exp_name} | {', '.join(map(str, sorted(g['seeds'])))} | "
+                     f"{', '.join(g['protocols'])} | {', '.join(map(str, evaluations))} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    runs = args.runs or sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "docs", "runs", "*")))
+    runs = [r for r in runs if os.path.isfile(os.path.join(r, "eval.json"))]
+    if not runs:
+        print("error: no run folder with an eval.json given (or under docs/runs/)", file=sys.stderr)
+        raise SystemExit(2)
+    try:
+        groups = aggregate(runs, args.window)
+    except (ValueError, KeyError, json.JSONDecodeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2)
+    print(markdown(groups))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump([{"env_id": k[0], "exp_name": k[1], **v} for k, v in sorted(groups.items())], f, indent=2)
