@@ -21,29 +21,31 @@ import tyro
 
 REPO = Path(__file__).resolve().parents[1]
 PUSHT = ["dit1dlnet_pusht.py", "diffusion_policy_unet.py", "diffusion_bc.py"]
+DIT_UNET = ["dit1dlnet_pusht.py", "diffusion_policy_unet.py"]  # lines DiffusionBC's one-action window changes
 ROBOMIMIC = ["dit1dlnet_robomimic.py", "diffusion_policy_unet_robomimic.py", "diffusion_bc_robomimic.py"]
 FAST = ["tests/test_reference_values.py", "tests/test_pusht_units.py", "tests/test_baselines_units.py"]
 LEARN = ["tests/test_learning.py"]
 EMA = ["tests/test_runs.py::test_ema_and_learning_rate_schedule_step_by_step"]
 
-# (what breaks, files, old line, new line, tests to run)
+# (what breaks, scripts that must hold the line (every other script holding it gets the same bug), old line, new
+# line, tests to run)
 MUTANTS = [
-    ("evaluate executes the 8 actions from the oldest observation", PUSHT,
+    ("evaluate executes the 8 actions from the oldest observation", DIT_UNET,
      "for action in chunk[:, args.obs_steps - 1:args.obs_steps - 1 + args.action_steps].transpose(1, 0, 2):",
      "for action in chunk[:, :args.action_steps].transpose(1, 0, 2):", FAST),
     ("observation history shifted the wrong way", PUSHT,
      "history = np.concatenate([history[:, 1:], state_to_obs(state, args.obs_type)[:, None]], axis=1)",
      "history = np.concatenate([state_to_obs(state, args.obs_type)[:, None], history[:, :-1]], axis=1)", FAST),
-    ("training windows padded by obs_steps, not obs_steps - 1, before an episode", PUSHT,
+    ("training windows padded by obs_steps, not obs_steps - 1, before an episode", DIT_UNET,
      "return make_windows(episode_ends, episodes, args.horizon, args.obs_steps - 1, args.action_steps - 1)",
      "return make_windows(episode_ends, episodes, args.horizon, args.obs_steps, args.action_steps - 1)", FAST),
-    ("training windows not padded after an episode", PUSHT,
+    ("training windows not padded after an episode", DIT_UNET,
      "return make_windows(episode_ends, episodes, args.horizon, args.obs_steps - 1, args.action_steps - 1)",
      "return make_windows(episode_ends, episodes, args.horizon, args.obs_steps - 1, 0)", FAST),
     ("window padding repeats the wrong edge frame", PUSHT,
      "frames = np.clip(first[:, None] + np.arange(horizon)[None, :], 0, length - 1)  # (W, horizon)",
      "frames = np.clip(first[:, None] + np.arange(horizon)[None, :], 0, length)  # (W, horizon)", FAST),
-    ("batch observations taken one frame late", PUSHT,
+    ("batch observations taken one frame late", DIT_UNET,
      "return obs_all[frames[:, :args.obs_steps]], action_all[frames]",
      "return obs_all[frames[:, 1:args.obs_steps + 1]], action_all[frames]", FAST),
     ("EMA decay one update ahead of Diffusion Policy's", PUSHT,
@@ -140,19 +142,22 @@ def main():
             shutil.copy2(REPO / name, root / name)
         rows = []
         for i in chosen:
-            what, targets, old, new, tests = MUTANTS[i - 1]
+            what, scripts, old, new, tests = MUTANTS[i - 1]
+            # every script that holds the line: the named ones must, and their twins get the same bug
+            targets = [t for t in PUSHT + ROBOMIMIC if (root / t).read_text().count(old) == 1]
+            if not set(scripts) <= set(targets):
+                sys.exit(f"mutant {i}: the line is not in {', '.join(sorted(set(scripts) - set(targets)))} "
+                         f"exactly once: {old}")
             originals = {t: (root / t).read_text() for t in targets}
             for target, text in originals.items():
-                if text.count(old) != 1:
-                    sys.exit(f"mutant {i}: the line is not in {target} exactly once: {old}")
                 (root / target).write_text(text.replace(old, new))
             code, tail, seconds = run_tests(root, tests, args.timeout)
             for target, text in originals.items():
                 (root / target).write_text(text)
             verdict = "caught" if code not in (0, 5) else "SURVIVED"
-            rows.append((i, what, ", ".join(targets), " ".join(Path(t).name for t in tests), verdict, tail, seconds))
+            rows.append((i, what, len(targets), " ".join(Path(t).name for t in tests), verdict, tail, seconds))
             print(f"{i:2d} {verdict:8s} {seconds:6.1f} s  {what}  [{tail}]", flush=True)
-    print("\n| # | bug (one line, in every copy) | files | tests run | result |\n|---|---|---|---|---|")
+    print("\n| # | bug (one line, in every copy) | copies | tests run | result |\n|---|---|---|---|---|")
     for i, what, targets, tests, verdict, tail, _ in rows:
         print(f"| {i} | {what} | {targets} | {tests} | {verdict} |")
 

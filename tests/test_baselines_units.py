@@ -35,6 +35,28 @@ def test_unet_levels_halve_the_horizon_twice(unet):
     assert lengths == [4, 8, 16]  # the middle runs at H/4, then each upsampling doubles the length back
 
 
+def test_unet_forward_is_diffusion_policys_u_net(unet):
+    """The forward pass written out from the network's own layers, as Diffusion Policy's ConditionalUnet1D runs:
+    condition [step embedding ; Linear(obs)], two blocks per level with the level's output kept as a skip before
+    each downsampling, two middle blocks, and each up level fed [x ; the skip of the same resolution], deepest first
+    (the first level's skip, at full length, is not used)."""
+    torch.manual_seed(0)
+    net = unet.ConditionalUnet1D(20, 2, 2, down_dims=(16, 32, 64), n_groups=4, step_embed_dim=32, obs_embed_dim=32)
+    a, k, obs = torch.randn(3, 16, 2), torch.tensor([0, 1, 4]), torch.randn(3, 2, 20)
+    c = torch.cat([net.step_mlp(k), net.obs_embed(obs.flatten(1))], dim=-1)
+    x = a.transpose(1, 2)
+    level_outputs = []
+    for block1, block2, downsample in net.down:
+        x = block2(block1(x, c), c)
+        level_outputs.append(x)  # (B, 16, 16), (B, 32, 8), (B, 64, 4)
+        x = downsample(x)
+    for block in net.mid:
+        x = block(x, c)
+    for (block1, block2, upsample), skip in zip(net.up, (level_outputs[2], level_outputs[1])):
+        x = upsample(block2(block1(torch.cat([x, skip], dim=1), c), c))
+    torch.testing.assert_close(net(a, k, obs), net.final(x).transpose(1, 2))
+
+
 @pytest.mark.parametrize("horizon,ok", [(16, True), (12, True), (4, True), (10, False), (18, False), (2, False)])
 def test_unet_horizon_check(unet, horizon, ok):
     args = unet.Args(horizon=horizon, action_steps=1)

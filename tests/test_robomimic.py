@@ -387,9 +387,10 @@ def test_a_hung_env_process_times_out_fails_its_episode_and_is_restarted(rm, lif
         env_args = json.loads(f["data"].attrs["env_args"])
     envs = rm.RobosuiteVectorEnv(2, env_args, LIFT_KEYS)
     try:
-        assert envs.REPLY_TIMEOUT_S >= 60  # the default leaves a slow reset alone
-        envs.REPLY_TIMEOUT_S = 3
-        envs.reset({0: 100000, 1: 100001}, set())
+        assert envs.REPLY_TIMEOUT_S >= 60  # the default leaves a slow reset (which builds the env) alone
+        replies = envs.reset({0: 100000, 1: 100001}, set())
+        assert [r["error"] for r in replies.values()] == [None, None]
+        envs.REPLY_TIMEOUT_S = 3  # a step takes milliseconds
         hung = envs.procs[1]
         os.kill(hung.pid, signal.SIGSTOP)
         action = np.array([-0.1, 0.0, 1.0, np.pi, 0.0, 0.0, -1.0])
@@ -399,6 +400,7 @@ def test_a_hung_env_process_times_out_fails_its_episode_and_is_restarted(rm, lif
         assert envs.procs[1] is not hung and envs.procs[1].is_alive()
         hung.join(timeout=10)
         assert not hung.is_alive()  # the stopped worker was killed, not left behind
+        envs.REPLY_TIMEOUT_S = 300  # the restarted worker builds its env at this reset
         replies = envs.reset({1: 100002}, set())
         assert replies[1]["error"] is None and replies[1]["obs"].shape == (19,)
     finally:
