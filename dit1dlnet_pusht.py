@@ -875,8 +875,7 @@ if __name__ == "__main__":
     ema = copy.deepcopy(model).requires_grad_(False)
     n_params = sum(p.numel() for p in model.parameters())
     print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
-          f"action {action_dim}, "
-          f"horizon {args.horizon})")
+          f"action {action_dim}, horizon {args.horizon})")
     diffusion = DDPM(args.diffusion_steps, device)
 
     if args.track:

@@ -185,9 +185,8 @@ def test_evaluation_starts_from_the_drawn_state_with_each_protocols_setter(pusht
     gym-pusht's reset_to_state. CleanDiffuser's env sets the angle first, so the block sits at the drawn position."""
     args = pusht.Args(obs_type="state", eval_episodes=2, num_envs=2, max_episode_steps=1, eval_states=eval_states,
                       seed=0)
-    identity = {key: pusht.Normalizer(-torch.ones(dim), torch.ones(dim)) for key, dim in (("obs", 5), ("action", 2))}
     sampler = RecordingSampler()
-    result = pusht.evaluate(torch.nn.Linear(1, 1), identity, sampler, args, torch.device("cpu"))
+    result = pusht.evaluate(torch.nn.Linear(1, 1), identity_normalizer(pusht), sampler, args, torch.device("cpu"))
     drawn = pusht.initial_states(args)
     np.testing.assert_allclose(result["initial_states"], drawn)
     first = sampler.histories[0][:, -1].double().numpy()  # (2, 5) newest observation at t = 0
@@ -214,6 +213,11 @@ def test_gym_states_are_what_gym_pusht_draws_for_the_seed(pusht):
         np.testing.assert_array_equal(drawn, again)
         assert np.abs(state[:2] - np.array(DP_STATES[i][:2])).max() > 1
     env.close()
+
+
+def identity_normalizer(script) -> dict:
+    """Normalizers that map the 5-dim state observation and the 2-dim action to themselves ([-1, 1] -> [-1, 1])."""
+    return {key: script.Normalizer(-torch.ones(dim), torch.ones(dim)) for key, dim in (("obs", 5), ("action", 2))}
 
 
 class RecordingPushT(gym.Env):
@@ -270,11 +274,8 @@ def test_receding_horizon_executes_the_8_actions_from_the_newest_observation(scr
         RecordingPushT.log = []
         args = script.Args(obs_type="state", eval_episodes=2, num_envs=2, max_episode_steps=20,
                            **({"horizon": 1, "action_steps": 1} if dbc else {}))
-        identity = {key: script.Normalizer(-torch.ones(dim), torch.ones(dim)) for key, dim in (("obs", 5),
-                                                                                               ("action", 2))}
         sampler = RecordingSampler()
-        model = torch.nn.Linear(1, 1)
-        script.evaluate(model, identity, sampler, args, torch.device("cpu"))
+        script.evaluate(torch.nn.Linear(1, 1), identity_normalizer(script), sampler, args, torch.device("cpu"))
         envs = list({id(e): e for e in RecordingPushT.log if e.actions}.values())  # each env logs every reset
         assert len(envs) == 2, name
         tags = sorted(int(e.tag) for e in envs)  # episode i starts from initial state i: tag = its agent y

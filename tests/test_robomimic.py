@@ -351,66 +351,69 @@ def test_a_simulator_error_ends_its_episode_as_a_failure(rm):
     np.testing.assert_array_equal(obs[[0, 2]], 1.0)
 
 
-def test_a_killed_env_process_fails_its_episode_and_is_restarted(rm, lift_hdf5, monkeypatch):
-    """An env process killed mid-episode (as the out-of-memory killer does) ends that episode with an error that
-    suggests --num-envs; the other env goes on, and the restarted worker takes the next episode."""
-    # the workers are started by reference to the script's env_worker, so the script must be importable by name
+@pytest.fixture
+def importable_rm(rm, monkeypatch):
+    """The script, importable by name: env workers are started by reference to its env_worker."""
     monkeypatch.syspath_prepend(str(REPO))
     monkeypatch.setitem(sys.modules, SCRIPT, rm)
+    return rm
+
+
+@pytest.fixture
+def two_lift_envs(importable_rm, lift_hdf5):
+    """Two Lift env processes, each reset once (so each has built its env)."""
     with h5py.File(lift_hdf5, "r") as f:
         env_args = json.loads(f["data"].attrs["env_args"])
-    envs = rm.RobosuiteVectorEnv(2, env_args, LIFT_KEYS)
+    envs = importable_rm.RobosuiteVectorEnv(2, env_args, LIFT_KEYS)
     try:
         replies = envs.reset({0: 100000, 1: 100001}, set())
         assert [r["error"] for r in replies.values()] == [None, None]
-        envs.procs[1].kill()
-        envs.procs[1].join()
-        action = np.array([-0.1, 0.0, 1.0, np.pi, 0.0, 0.0, -1.0])  # gripper down, above the table
-        replies = envs.step({0: action, 1: action}, set())
-        assert replies[0]["error"] is None and replies[0]["obs"].shape == (19,)
-        assert "the env process stopped" in replies[1]["error"] and "--num-envs" in replies[1]["error"]
-        assert envs.procs[1].is_alive()
-        replies = envs.reset({1: 100002}, set())
-        assert replies[1]["error"] is None and replies[1]["obs"].shape == (19,)
+        yield envs
     finally:
         envs.close()
 
 
-def test_a_hung_env_process_times_out_fails_its_episode_and_is_restarted(rm, lift_hdf5, monkeypatch):
+ABOVE_THE_TABLE = np.array([-0.1, 0.0, 1.0, np.pi, 0.0, 0.0, -1.0])  # an absolute action: gripper down, open
+
+
+def test_a_killed_env_process_fails_its_episode_and_is_restarted(two_lift_envs):
+    """An env process killed mid-episode (as the out-of-memory killer does) ends that episode with an error that
+    suggests --num-envs; the other env goes on, and the restarted worker takes the next episode."""
+    envs = two_lift_envs
+    envs.procs[1].kill()
+    envs.procs[1].join()
+    replies = envs.step({0: ABOVE_THE_TABLE, 1: ABOVE_THE_TABLE}, set())
+    assert replies[0]["error"] is None and replies[0]["obs"].shape == (19,)
+    assert "the env process stopped" in replies[1]["error"] and "--num-envs" in replies[1]["error"]
+    assert envs.procs[1].is_alive()
+    replies = envs.reset({1: 100002}, set())
+    assert replies[1]["error"] is None and replies[1]["obs"].shape == (19,)
+
+
+def test_a_hung_env_process_times_out_fails_its_episode_and_is_restarted(two_lift_envs):
     """A worker that stops answering (here: stopped with SIGSTOP) is given up after REPLY_TIMEOUT_S, restarted, and
     its episode fails, instead of hanging the training run."""
     import signal
 
-    monkeypatch.syspath_prepend(str(REPO))
-    monkeypatch.setitem(sys.modules, SCRIPT, rm)
-    with h5py.File(lift_hdf5, "r") as f:
-        env_args = json.loads(f["data"].attrs["env_args"])
-    envs = rm.RobosuiteVectorEnv(2, env_args, LIFT_KEYS)
-    try:
-        assert envs.REPLY_TIMEOUT_S >= 60  # the default leaves a slow reset (which builds the env) alone
-        replies = envs.reset({0: 100000, 1: 100001}, set())
-        assert [r["error"] for r in replies.values()] == [None, None]
-        envs.REPLY_TIMEOUT_S = 3  # a step takes milliseconds
-        hung = envs.procs[1]
-        os.kill(hung.pid, signal.SIGSTOP)
-        action = np.array([-0.1, 0.0, 1.0, np.pi, 0.0, 0.0, -1.0])
-        replies = envs.step({0: action, 1: action}, set())
-        assert replies[0]["error"] is None
-        assert "no reply within 3 s" in replies[1]["error"]
-        assert envs.procs[1] is not hung and envs.procs[1].is_alive()
-        hung.join(timeout=10)
-        assert not hung.is_alive()  # the stopped worker was killed, not left behind
-        envs.REPLY_TIMEOUT_S = 300  # the restarted worker builds its env at this reset
-        replies = envs.reset({1: 100002}, set())
-        assert replies[1]["error"] is None and replies[1]["obs"].shape == (19,)
-    finally:
-        envs.close()
+    envs = two_lift_envs
+    assert envs.REPLY_TIMEOUT_S >= 60  # the default leaves a slow reset (which builds the env) alone
+    envs.REPLY_TIMEOUT_S = 3  # a step takes milliseconds
+    hung = envs.procs[1]
+    os.kill(hung.pid, signal.SIGSTOP)
+    replies = envs.step({0: ABOVE_THE_TABLE, 1: ABOVE_THE_TABLE}, set())
+    assert replies[0]["error"] is None
+    assert "no reply within 3 s" in replies[1]["error"]
+    assert envs.procs[1] is not hung and envs.procs[1].is_alive()
+    hung.join(timeout=10)
+    assert not hung.is_alive()  # the stopped worker was killed, not left behind
+    envs.REPLY_TIMEOUT_S = 300  # the restarted worker builds its env at this reset
+    replies = envs.reset({1: 100002}, set())
+    assert replies[1]["error"] is None and replies[1]["obs"].shape == (19,)
 
 
-def test_an_evaluation_where_every_episode_errors_fails_loudly(rm, monkeypatch):
+def test_an_evaluation_where_every_episode_errors_fails_loudly(importable_rm):
     """A systematic failure (here: an env that cannot be built) must not become a 0.0 success rate."""
-    monkeypatch.syspath_prepend(str(REPO))
-    monkeypatch.setitem(sys.modules, SCRIPT, rm)
+    rm = importable_rm
     args = rm.Args(eval_episodes=2, num_envs=2, max_episode_steps=5, horizon=4, obs_steps=2, action_steps=2,
                    diffusion_steps=2)
     env_args = {"env_name": "NoSuchRobosuiteEnv", "type": 1, "env_kwargs": {"robots": "Panda"}}

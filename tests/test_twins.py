@@ -93,14 +93,10 @@ def compared_pairs(defs: dict) -> list:
             for name in sorted(defs[a].keys() & defs[b].keys()) if not may_differ(name, a, b)]
 
 
-def differences(defs: dict) -> list:
-    return [(name, a, b) for name, a, b in compared_pairs(defs) if defs[a][name] != defs[b][name]]
-
-
-def differences_of(defs: dict, name: str) -> list:
-    """`differences`, for one name only."""
-    return [(name, a, b) for a, b in itertools.combinations(defs, 2)
-            if name in defs[a] and name in defs[b] and not may_differ(name, a, b) and defs[a][name] != defs[b][name]]
+def differences(defs: dict, only: str = None) -> list:
+    """The compared definitions (or those named `only`) whose two copies are not the same text."""
+    return [(name, a, b) for name, a, b in compared_pairs(defs)
+            if (only is None or name == only) and defs[a][name] != defs[b][name]]
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +149,7 @@ def test_a_one_token_change_in_any_compared_definition_of_any_script_fails_the_t
         for mutant in one_token_mutants(defs[script][name]):
             assert mutant != defs[script][name]
             mutated = {**defs, script: {**defs[script], name: mutant}}
-            assert any((name, *sorted((script, other), key=list(SCRIPTS).index)) in differences_of(mutated, name)
+            assert any((name, *sorted((script, other), key=list(SCRIPTS).index)) in differences(mutated, name)
                        for other in others), (script, name)
             caught += 1
     assert caught > 500
