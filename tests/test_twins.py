@@ -22,23 +22,36 @@ SCRIPTS = {
     "dit1dlnet_robomimic": ("robomimic", "dit1dlnet"),
     "diffusion_policy_unet_robomimic": ("robomimic", "unet"),
     "diffusion_bc_robomimic": ("robomimic", "dbc"),
+    "dit1dlnet_kitchen": ("kitchen", "dit1dlnet"),
+    "diffusion_policy_unet_kitchen": ("kitchen", "unet"),
+    "diffusion_bc_kitchen": ("kitchen", "dbc"),
 }
 METHODS = {"dit1dlnet", "unet", "dbc"}
-FAMILIES = {"pusht", "robomimic"}
+FAMILIES = {"pusht", "robomimic", "kitchen"}
 
-# Definitions that differ between benchmark families (for the same method), and why.
+# Definitions that differ between benchmark families (for the same method): name -> (families whose copy differs
+# from the others' (a pair may differ when it involves one of them), why).
 FAMILY_SPECIFIC = {
-    "Args": "each family has its own data and evaluation flags",
-    "ARCH_KEYS": "Push-T's obs_type, robomimic's env_id and obs_keys",
-    "check_args": "each family's flags are checked",
-    "make_env": "gym-pusht vs robosuite",
-    "dims_of": "Push-T's dims follow --obs-type; robomimic's come from the file or the checkpoint",
-    "locate_dataset": "each family's dataset paths and error messages",
-    "download_dataset": "pusht.zip vs one robomimic HDF5 file",
-    "load_dataset": "zarr replay buffer vs robomimic HDF5",
-    "load_checkpoint": "a robomimic checkpoint also carries the env_args its env is built from",
-    "evaluate": "the simulator: vectorized gym-pusht in-process vs robosuite worker processes",
-    "__main__": "robomimic builds its evaluation env from the dataset's (or checkpoint's) env_args",
+    "Args": (FAMILIES, "each family has its own data and evaluation flags"),
+    "ARCH_KEYS": (FAMILIES, "Push-T's obs_type, robomimic's env_id and obs_keys, Kitchen's env_id and action_space"),
+    "check_args": (FAMILIES, "each family's flags are checked"),
+    "ENV_IDS": ({"kitchen"}, "robomimic's tasks vs Kitchen's datasets"),
+    "make_env": (FAMILIES, "gym-pusht vs robosuite vs FrankaKitchen-v1"),
+    "env_worker": ({"kitchen"}, "a robosuite env vs a FrankaKitchen-v1 env in the worker process"),
+    "env_to_policy_action": ({"kitchen"}, "robomimic's 6D rotations vs Kitchen's joint targets or velocities"),
+    "policy_to_env_action": ({"kitchen"}, "robomimic's 6D rotations vs Kitchen's joint targets or velocities"),
+    "dims_of": ({"pusht"}, "Push-T's dims follow --obs-type; robomimic's and Kitchen's come from the file or the "
+                           "checkpoint"),
+    "locate_dataset": (FAMILIES, "each family's dataset paths and error messages"),
+    "download_dataset": (FAMILIES, "pusht.zip vs one robomimic HDF5 file"),
+    "load_dataset": (FAMILIES, "zarr replay buffer vs robomimic HDF5 vs Minari HDF5"),
+    "load_checkpoint": ({"pusht"}, "a robomimic or Kitchen checkpoint also carries the env_args its env is built "
+                                   "from"),
+    "take_replies": ({"kitchen"}, "a robomimic episode ends at success; a Kitchen episode collects its tasks"),
+    "evaluate": (FAMILIES, "the simulator: vectorized gym-pusht in-process vs robosuite or kitchen worker "
+                           "processes, and Kitchen's p1..p7"),
+    "__main__": ({"pusht"}, "robomimic and Kitchen build their evaluation env from the dataset's (or checkpoint's) "
+                            "env_args"),
 }
 # Definitions that differ between methods: name -> (methods whose copy differs, in which families, why).
 METHOD_SPECIFIC = {
@@ -80,7 +93,9 @@ def definitions(text: str) -> dict:
 def may_differ(name: str, a: str, b: str) -> bool:
     (family_a, method_a), (family_b, method_b) = SCRIPTS[a], SCRIPTS[b]
     if family_a != family_b and name in FAMILY_SPECIFIC:
-        return True
+        families, _ = FAMILY_SPECIFIC[name]
+        if {family_a, family_b} & families:
+            return True
     if method_a != method_b and name in METHOD_SPECIFIC:
         methods, families, _ = METHOD_SPECIFIC[name]
         return bool({method_a, method_b} & methods) and bool({family_a, family_b} & families)
@@ -115,7 +130,8 @@ def test_every_shared_definition_is_identical_unless_allowed(defs):
     for must in ("DDPM", "Normalizer", "make_windows", "save_checkpoint", "load_checkpoint", "summarize",
                  "evaluate", "initial_states", "dp_initial_state", "set_pusht_state", "block_keypoints",
                  "DiT1dLnet", "DiTBlock", "ChiResidualBlock", "RobosuiteVectorEnv", "env_worker", "make_env",
-                 "load_robomimic_hdf5", "delta_to_absolute_actions", "__main__"):
+                 "load_robomimic_hdf5", "delta_to_absolute_actions", "__main__", "KitchenVectorEnv",
+                 "load_minari_hdf5", "task_metrics", "data_roots", "read_array"):
         assert must in compared, must
 
 
