@@ -5,6 +5,9 @@ A run is a folder runs/<env_id>__<exp_name>__<seed>__<time>/ (or a copy under do
 with the same env_id and exp_name are seeds of one method. LAST and MAX are recomputed here from the evaluations,
 not read from the summary the run wrote.
 
+Franka Kitchen runs (their evaluations carry p1..p7) get a second table, the paper's Table 2: LAST and MAX of
+p1..p4 (the score is (p1 + p2 + p3 + p4) / 4 and the success rate p4).
+
     python benchmarks/results_table.py                                   # every run kept under docs/runs/
     python benchmarks/results_table.py runs/pusht__evidence_* --out /tmp/results.json
 """
@@ -32,9 +35,9 @@ class Args:
 def last_and_max(evaluations: list, window: int = 10) -> dict:
     evaluations = sorted(evaluations, key=lambda e: e["step"])
     last, recent = evaluations[-1], evaluations[-window:]
+    metrics = ["score", "success_rate"] + [f"p{i}" for i in range(1, 5) if f"p{i}" in last]
     return {"last_step": last["step"], "evaluations": len(evaluations),
-            "last_score": last["score"], "last_success_rate": last["success_rate"],
-            "max_score": max(e["score"] for e in recent), "max_success_rate": max(e["success_rate"] for e in recent)}
+            **{f"last_{m}": last[m] for m in metrics}, **{f"max_{m}": max(e[m] for e in recent) for m in metrics}}
 
 
 def mean_std(values: list) -> tuple:
@@ -59,8 +62,9 @@ def aggregate(runs: List[str], window: int = 10) -> dict:
         group["protocols"].update(e.get("eval_states", "gym" if env_id == "pusht" else "-") for e in evaluations)
         group["per_run"].append(last_and_max(evaluations, window))
     for group in groups.values():
-        for metric in ("last_score", "last_success_rate", "max_score", "max_success_rate"):
-            group[metric] = mean_std([r[metric] for r in group["per_run"]])
+        for metric in group["per_run"][0]:
+            if metric.startswith(("last_", "max_")) and metric != "last_step":
+                group[metric] = mean_std([r[metric] for r in group["per_run"]])
         group["protocols"] = sorted(group["protocols"])
     return groups
 
@@ -77,6 +81,20 @@ def markdown(groups: dict) -> str:
     return "\n".join(lines)
 
 
+def p_markdown(groups: dict) -> str:
+    """Table 2: p1..p4 of the Franka Kitchen groups, LAST / MAX (mean over seeds)."""
+    kitchen = {k: g for k, g in groups.items() if "last_p1" in g}
+    if not kitchen:
+        return ""
+    lines = ["| benchmark | method (exp_name) | seeds | p1 LAST / MAX | p2 LAST / MAX | p3 LAST / MAX | p4 LAST / MAX |",
+             "|---|---|---|---|---|---|---|"]
+    for (env_id, exp_name), g in sorted(kitchen.items()):
+        cells = [f"{g[f'last_p{i}'][0]:.3f} / {g[f'max_p{i}'][0]:.3f}" for i in range(1, 5)]
+        lines.append(f"| {env_id} | {exp_name} | {', '.join(map(str, sorted(g['seeds'])))} | " + " | ".join(cells)
+                     + " |")
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     runs = args.runs or sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "docs", "runs", "*")))
@@ -90,6 +108,8 @@ if __name__ == "__main__":
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2)
     print(markdown(groups))
+    if p_markdown(groups):
+        print("\n" + p_markdown(groups))
     if args.out:
         with open(args.out, "w") as f:
             json.dump([{"env_id": k[0], "exp_name": k[1], **v} for k, v in sorted(groups.items())], f, indent=2)

@@ -76,3 +76,22 @@ def test_results_table_takes_last_and_the_best_of_the_last_10_then_mean_and_std_
                                 }.items():
         assert row[metric][0] == pytest.approx(mean) and row[metric][1] == pytest.approx(std), metric
     assert "| pusht | evidence_x | 0, 1 | dp | 12 | 0.700 ± 0.141 |" in proc.stdout
+
+
+def test_results_table_gives_kitchen_runs_the_p_table(tmp_path):
+    """A Kitchen run's evaluations carry p1..p7: the second table has LAST / MAX of p1..p4 (MAX of each p on its
+    own, over the last 10 evaluations)."""
+    folder = tmp_path / "kitchen-complete__kitchen_x__0__123"
+    folder.mkdir()
+    ps = [[1.0, 0.5, 0.2, 0.0], [0.8, 0.8, 0.4, 0.1], [0.9, 0.6, 0.3, 0.05]]
+    evaluations = [{"step": 10 * (i + 1), "score": sum(p) / 4, "success_rate": p[3],
+                    **{f"p{j + 1}": v for j, v in enumerate(p)}, "p5": 0.0, "p6": 0.0, "p7": 0.0}
+                   for i, p in enumerate(ps)]
+    (folder / "eval.json").write_text(json.dumps({"evaluations": evaluations}))
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "results_table.py"), str(folder)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "| kitchen-complete | kitchen_x | 0 | 0.900 / 1.000 | 0.600 / 0.800 | 0.300 / 0.400 | 0.050 / 0.100 |" \
+        in proc.stdout
+    assert "| kitchen-complete | kitchen_x | 0 | - | 3 | 0.463 ± 0.000 | 0.050 ± 0.000 | 0.525 ± 0.000 |" \
+        in proc.stdout
