@@ -136,11 +136,19 @@ class Args:
     """log the loss to TensorBoard every this many steps"""
     num_threads: int = 0
     """torch CPU threads (0: torch's default)"""
+    amp: Literal["none", "bf16"] = "none"
+    """mixed precision for the network in training: bf16 autocast (the DDPM schedule and the loss stay float32)"""
+    compile: bool = False
+    """train through torch.compile(network) (evaluation runs the EMA network uncompiled)"""
+    compile_backend: str = "inductor"
+    """torch.compile's backend: inductor (generated kernels; minutes to compile on a CPU) or aot_eager (no codegen)"""
 
 
 # Architecture flags: a checkpoint can only be resumed or evaluated by a network built from the same values.
 ARCH_KEYS = ("env_id", "action_space", "horizon", "obs_steps", "action_steps", "down_dims", "kernel_size",
              "n_groups", "step_embed_dim", "obs_embed_dim", "diffusion_steps")
+# The CPU-sized run of this script, named when the full recipe starts on a CPU.
+CPU_RECIPE = "benchmarks/kitchen_cpu_recipe_unet.sh"
 
 
 class UserError(Exception):
@@ -148,7 +156,8 @@ class UserError(Exception):
 
 
 def fail(message: str):
-    print(f"error: {message}", file=sys.stderr)
+    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank fails alike; rank 0 says why
+        print(f"error: {message}", file=sys.stderr)
     raise SystemExit(2)
 
 
@@ -236,8 +245,8 @@ def make_env(env_args: dict, max_episode_steps: int, render: bool = False):
     gym.register_envs(gymnasium_robotics)
     warnings.filterwarnings("ignore", message=".*share an object")  # the env checker: the constant goal dict
     kwargs = {**env_args["env_kwargs"], "tasks_to_complete": list(ALL_TASKS)}
-    return gym.make(env_args["env_name"], max_episode_steps=max_episode_steps,
-                    render_mode="rgb_array" if render else None, **kwargs)
+    video = {"render_mode": "rgb_array", "width": 256, "height": 256} if render else {}  # as robomimic's videos
+    return gym.make(env_args["env_name"], max_episode_steps=max_episode_steps, **video, **kwargs)
 
 
 def env_worker(pipe, env_args: dict, max_episode_steps: int, render: bool):
@@ -254,6 +263,8 @@ def env_worker(pipe, env_args: dict, max_episode_steps: int, render: bool):
     while True:
         command, value = pipe.recv()
         if command == "close":
+            if env is not None:
+                env.close()  # frees the offscreen renderer's context while it still exists
             break
         reply = {"obs": None, "tasks": [], "frame": None, "error": None, "render_error": None}
         try:
@@ -664,11 +675,14 @@ class DDPM:
         ab = self.alpha_bars[k].view(-1, *([1] * (x0.dim() - 1)))
         return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
 
-    def loss(self, model, x0, obs, generator):
-        """Eq. (4): MSE between the sampled noise and the network's prediction, at a uniformly drawn step."""
+    def loss(self, model, x0, obs, generator, part: slice = slice(None)):
+        """Eq. (4): MSE between the sampled noise and the network's prediction, at a uniformly drawn step. Noise and
+        steps are drawn for the whole batch and only `part` of it (a rank's slice under torchrun) is predicted, so
+        that N ranks draw what one process draws. The loss is float32 also when the network runs in bf16."""
         noise = torch.randn(x0.shape, generator=generator, device=x0.device)
         k = torch.randint(0, self.num_steps, (x0.shape[0],), generator=generator, device=x0.device)
-        return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs), noise)
+        x0, obs, noise, k = x0[part], obs[part], noise[part], k[part]
+        return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs).float(), noise)
 
     def step(self, eps: torch.Tensor, k: int, x_k: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """One ancestral step x_k -> x_{k-1}: eq. (7)'s x0 estimate, clipped to [-1, 1], then the posterior mean
@@ -868,11 +882,92 @@ def check_same_architecture(args: Args, ckpt: dict, path: str):
                         f"pass the original run's flags with --resume")
 
 
+# ------------------------------------------------------------------------------------------ distributed training
+# `torchrun --nproc-per-node N <script>.py ...` trains with DistributedDataParallel: every rank draws the same global
+# batch (window indices, noise, diffusion steps) from the same seeded generator and trains on its own slice, so the
+# averaged gradient is the full batch's and N ranks train as one process would, up to float rounding. Rank 0 alone
+# evaluates and writes logs, eval.json, videos and checkpoints while the others wait.
+def world_size_of() -> int:
+    """The number of processes torchrun started (1 for a plain `python` run)."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def init_distributed(args) -> tuple:
+    """(rank, world size, device). Under torchrun this joins the process group, NCCL on GPUs (one per rank) and gloo
+    on CPUs; a plain run initializes nothing."""
+    world_size = world_size_of()
+    cuda = torch.cuda.is_available() and args.cuda
+    if world_size == 1:
+        return 0, 1, torch.device("cuda" if cuda else "cpu")
+    import datetime
+
+    import torch.distributed as dist
+
+    device = torch.device("cuda", int(os.environ["LOCAL_RANK"])) if cuda else torch.device("cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+    # the other ranks wait while rank 0 evaluates: allow that far longer than the default timeout
+    dist.init_process_group("nccl" if cuda else "gloo", timeout=datetime.timedelta(hours=2))
+    return dist.get_rank(), world_size, device
+
+
+def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
+    """The mean of a scalar over the ranks (the value itself in a plain run)."""
+    if world_size == 1:
+        return value.detach()
+    import torch.distributed as dist
+
+    total = value.detach().clone()
+    dist.all_reduce(total)
+    return total / world_size
+
+
+def ranks_agree(model: nn.Module, world_size: int) -> bool:
+    """Whether every rank holds the same weights, by an exact float64 checksum of each rank's parameters."""
+    import torch.distributed as dist
+
+    flat = torch.cat([p.detach().double().flatten() for p in model.parameters()])
+    weights = torch.arange(1, flat.numel() + 1, dtype=torch.float64, device=flat.device)
+    mine = torch.stack([flat.sum(), (flat * weights).sum()])
+    every = [torch.zeros_like(mine) for _ in range(world_size)]
+    dist.all_gather(every, mine)
+    return all(torch.equal(other, every[0]) for other in every)
+
+
+class NoWriter:
+    """SummaryWriter's stand-in on the ranks other than 0, which write no logs."""
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: None
+
+
+def seconds_per_step(train_model, diffusion, windows, obs_all, action_all, args, device, part) -> float:
+    """The median of 3 timed forward and backward passes on batches drawn with a generator of their own: the
+    training RNG, the weights and the optimizer are untouched (gradients are reset before every training step)."""
+    probe = torch.Generator(device=device).manual_seed(0)
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=probe, device=device)]
+        obs, actions = window_tensors(batch, obs_all, action_all, args)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
+            loss = diffusion.loss(train_model, actions, obs, probe, part)
+        loss.backward()
+        times.append(time.perf_counter() - start)
+    train_model.zero_grad(set_to_none=True)
+    return float(np.median(times))
+
+
 # ------------------------------------------------------------------------------------------------------------- main
 if __name__ == "__main__":
     args = tyro.cli(Args)
     try:
         check_args(args)
+        if args.batch_size % world_size_of() != 0:
+            raise UserError(f"--batch-size {args.batch_size} does not split into {world_size_of()} equal slices, one "
+                            f"per torchrun process; use a multiple of {world_size_of()}")
+        if args.eval_only and world_size_of() > 1:
+            raise UserError("--eval-only runs in one process: start it with python, not torchrun")
         ckpt = None
         if args.eval_only:
             ckpt = load_checkpoint(args.checkpoint)
@@ -893,7 +988,9 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.num_threads > 0:
         torch.set_num_threads(args.num_threads)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    rank, world_size, device = init_distributed(args)
+    main = rank == 0  # only rank 0 prints, evaluates and writes
+    part = slice(rank * args.batch_size // world_size, (rank + 1) * args.batch_size // world_size)  # its slice
 
     if not args.eval_only:
         # Data: the whole low-dim dataset lives on the device; batches are gathered by index. This comes before
@@ -912,7 +1009,8 @@ if __name__ == "__main__":
                     and torch.equal(value["high"], normalizer[key].high.cpu())):
                 fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
                      f"the dataset and --max-train-episodes of the original run")
-        print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
+        if main:
+            print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
 
     if ckpt is not None and args.resume is not None:
         run_name = ckpt["args"]["run_name"]  # a resumed run continues in its own folder
@@ -921,26 +1019,28 @@ if __name__ == "__main__":
         if args.eval_only:
             run_name += "__eval"
     run_dir = os.path.join("runs", run_name)
-    if ckpt is None or args.eval_only:
+    if main and (ckpt is None or args.eval_only):
         if os.path.exists(run_dir):
             fail(f"{run_dir} already exists; wait a second and start again")
-    os.makedirs(run_dir, exist_ok=True)
+    if main:
+        os.makedirs(run_dir, exist_ok=True)
 
     obs_dim, action_dim = dims_of(data, ckpt)
     env_args = ckpt["env_args"] if args.eval_only else data["env_args"]  # the evaluation env is built from these
     model = build_model(args, obs_dim, action_dim).to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
     n_params = sum(p.numel() for p in model.parameters())
-    print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
-          f"action {action_dim}, horizon {args.horizon})")
+    if main:
+        print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
+              f"action {action_dim}, horizon {args.horizon})" + (f", {world_size} ranks" if world_size > 1 else ""))
     diffusion = DDPM(args.diffusion_steps, device)
 
-    if args.track:
+    if args.track and main:
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=vars(args), name=run_name, save_code=True)
-    writer = SummaryWriter(run_dir)
+    writer = SummaryWriter(run_dir) if main else NoWriter()
     writer.add_text("hyperparameters",
                     "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{k}|{v}|" for k, v in vars(args).items()])))
     writer.add_scalar("charts/num_parameters", n_params, 0)
@@ -996,7 +1096,8 @@ if __name__ == "__main__":
         if os.path.exists(eval_path):
             with open(eval_path) as f:
                 history = [e for e in json.load(f)["evaluations"] if e["step"] <= step]
-        print(f"resumed {args.resume} at step {step}")
+        if main:
+            print(f"resumed {args.resume} at step {step}")
 
     def checkpoint_payload():
         return {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
@@ -1044,15 +1145,30 @@ if __name__ == "__main__":
         segment_start, segment_step = time.time(), step
 
     model.train()
+    train_model = model  # what the loss runs: the network, wrapped for DDP and compiled when asked
+    if world_size > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        train_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    if args.compile:
+        train_model = torch.compile(train_model, backend=args.compile_backend)
+    if device.type == "cpu" and args.total_steps - step >= 100_000:  # the first minute on a CPU: say what is coming
+        seconds = seconds_per_step(train_model, diffusion, windows, obs_all, action_all, args, device, part)
+        if main:
+            print(f"note: no GPU in use: one training step takes {seconds:.2f} s here, so {args.total_steps - step:,} "
+                  f"steps would take {seconds * (args.total_steps - step) / 3600:,.0f} hours; a run sized for a CPU "
+                  f"is `bash {CPU_RECIPE}` (README, CPU recipe). Continuing as asked.")
     segment_start, segment_step = time.time(), step  # steps/s is measured between evaluations
-    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True)
+    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True, disable=not main)
     while step < args.total_steps:
         batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
         obs, actions = window_tensors(batch, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
-        loss = diffusion.loss(model, actions, obs, generator)
-        if not torch.isfinite(loss):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
+            loss = diffusion.loss(train_model, actions, obs, generator, part)
+        mean_loss = global_mean(loss, world_size)  # the whole batch's loss, the same on every rank
+        if not torch.isfinite(mean_loss):
             bar.close()
-            fail(f"the loss became {loss.item()} at step {step + 1}; lower --learning-rate or check the data "
+            fail(f"the loss became {mean_loss.item()} at step {step + 1}; lower --learning-rate or check the data "
                  f"({kept_checkpoint()})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -1068,17 +1184,32 @@ if __name__ == "__main__":
         bar.update(1)
         if step % args.log_every == 0 or step == args.total_steps:
             sps = (step - segment_step) / (time.time() - segment_start)
-            writer.add_scalar("losses/loss", loss.item(), step)
+            writer.add_scalar("losses/loss", mean_loss.item(), step)
             writer.add_scalar("charts/learning_rate", lr_scheduler.get_last_lr()[0], step)
             writer.add_scalar("charts/SPS", sps, step)
-            bar.set_postfix(loss=f"{loss.item():.4f}", sps=f"{sps:.1f}")
+            bar.set_postfix(loss=f"{mean_loss.item():.4f}", sps=f"{sps:.1f}")
         if step % args.eval_every == 0 or step == args.total_steps:
-            try:
-                run_evaluation()
-            except UserError as exc:
-                bar.close()
-                fail(f"{exc} at step {step} ({kept_checkpoint()})")
+            if main:
+                try:
+                    run_evaluation()
+                except UserError as exc:
+                    bar.close()
+                    fail(f"{exc} at step {step} ({kept_checkpoint()})")
+            if world_size > 1:
+                import torch.distributed as dist
+
+                dist.barrier()  # the other ranks wait for rank 0's evaluation and checkpoint
     bar.close()
+    if world_size > 1:
+        agree = ranks_agree(model, world_size)
+        if main:
+            print(f"ranks agree: {agree} (the weights of all {world_size} ranks are "
+                  f"{'identical' if agree else 'NOT identical'})")
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
+    if not main:
+        raise SystemExit(0)
     summary = summarize(history)
     write_json(eval_path, {"evaluations": history, "summary": summary})
     writer.close()

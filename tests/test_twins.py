@@ -36,6 +36,7 @@ FAMILY_SPECIFIC = {
     "ARCH_KEYS": (FAMILIES, "Push-T's obs_type, robomimic's env_id and obs_keys, Kitchen's env_id and action_space"),
     "check_args": (FAMILIES, "each family's flags are checked"),
     "ENV_IDS": ({"kitchen"}, "robomimic's tasks vs Kitchen's datasets"),
+    "CPU_RECIPE": (FAMILIES, "each family's CPU recipe script"),
     "make_env": (FAMILIES, "gym-pusht vs robosuite vs FrankaKitchen-v1"),
     "env_worker": ({"kitchen"}, "a robosuite env vs a FrankaKitchen-v1 env in the worker process"),
     "env_to_policy_action": ({"kitchen"}, "robomimic's 6D rotations vs Kitchen's joint targets or velocities"),
@@ -59,6 +60,7 @@ METHOD_SPECIFIC = {
     "ARCH_KEYS": (METHODS, FAMILIES, "each network's architecture flags"),
     "check_args": (METHODS, FAMILIES, "each network's flags are checked"),
     "build_model": (METHODS, FAMILIES, "the network itself"),
+    "CPU_RECIPE": (METHODS, FAMILIES, "each method's CPU recipe script"),
     "DDPM": ({"dbc"}, FAMILIES, "DiffusionBC's sampler adds Diffusion-X, extra denoising passes at k = 0"),
     "evaluate": ({"dbc"}, FAMILIES, "DiffusionBC's one-action chunk starts at the newest observation, and it "
                                     "samples with Diffusion-X; on robomimic it may execute delta actions"),
@@ -126,12 +128,13 @@ def test_every_shared_definition_is_identical_unless_allowed(defs):
     # what the test covers: every name two scripts share is compared somewhere, unless allow-listed for all pairs
     compared = {name for name, _, _ in compared_pairs(defs)}
     shared = {name for a, b in itertools.combinations(defs, 2) for name in defs[a].keys() & defs[b].keys()}
-    assert shared - compared <= {"Args", "ARCH_KEYS", "check_args"}
+    assert shared - compared <= {"Args", "ARCH_KEYS", "check_args", "CPU_RECIPE"}
     for must in ("DDPM", "Normalizer", "make_windows", "save_checkpoint", "load_checkpoint", "summarize",
                  "evaluate", "initial_states", "dp_initial_state", "set_pusht_state", "block_keypoints",
                  "DiT1dLnet", "DiTBlock", "ChiResidualBlock", "RobosuiteVectorEnv", "env_worker", "make_env",
                  "load_robomimic_hdf5", "delta_to_absolute_actions", "__main__", "KitchenVectorEnv",
-                 "load_minari_hdf5", "task_metrics", "data_roots", "read_array"):
+                 "load_minari_hdf5", "task_metrics", "data_roots", "read_array", "init_distributed", "global_mean",
+                 "ranks_agree", "NoWriter", "seconds_per_step"):
         assert must in compared, must
 
 
