@@ -21,6 +21,7 @@ is (p1 + p2 + p3 + p4) / 4.
 # ---------------------------------------------------------------------------------------------------------- imports
 import contextlib
 import copy
+import datetime
 import io
 import json
 import math
@@ -39,6 +40,7 @@ from typing import Literal, Optional
 import h5py
 import numpy as np
 import torch
+import torch.distributed as dist
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
@@ -888,10 +890,6 @@ def init_distributed(args) -> tuple:
     cuda = torch.cuda.is_available() and args.cuda
     if world_size == 1:
         return 0, 1, torch.device("cuda" if cuda else "cpu")
-    import datetime
-
-    import torch.distributed as dist
-
     device = torch.device("cuda", int(os.environ["LOCAL_RANK"])) if cuda else torch.device("cpu")
     if cuda:
         torch.cuda.set_device(device)
@@ -904,8 +902,6 @@ def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
     """The mean of a scalar over the ranks (the value itself in a plain run)."""
     if world_size == 1:
         return value.detach()
-    import torch.distributed as dist
-
     total = value.detach().clone()
     dist.all_reduce(total)
     return total / world_size
@@ -913,8 +909,6 @@ def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
 
 def ranks_agree(model: nn.Module, world_size: int) -> bool:
     """Whether every rank holds the same weights, by an exact float64 checksum of each rank's parameters."""
-    import torch.distributed as dist
-
     flat = torch.cat([p.detach().double().flatten() for p in model.parameters()])
     weights = torch.arange(1, flat.numel() + 1, dtype=torch.float64, device=flat.device)
     mine = torch.stack([flat.sum(), (flat * weights).sum()])
@@ -928,23 +922,6 @@ class NoWriter:
 
     def __getattr__(self, name):
         return lambda *args, **kwargs: None
-
-
-def seconds_per_step(train_model, diffusion, windows, obs_all, action_all, args, device, part) -> float:
-    """The median of 3 timed forward and backward passes on batches drawn with a generator of their own: the
-    training RNG, the weights and the optimizer are untouched (gradients are reset before every training step)."""
-    probe = torch.Generator(device=device).manual_seed(0)
-    times = []
-    for _ in range(3):
-        start = time.perf_counter()
-        batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=probe, device=device)]
-        obs, actions = window_tensors(batch, obs_all, action_all, args)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
-            loss = diffusion.loss(train_model, actions, obs, probe, part)
-        loss.backward()
-        times.append(time.perf_counter() - start)
-    train_model.zero_grad(set_to_none=True)
-    return float(np.median(times))
 
 
 # ------------------------------------------------------------------------------------------------------------- main
@@ -1008,10 +985,9 @@ if __name__ == "__main__":
         if args.eval_only:
             run_name += "__eval"
     run_dir = os.path.join("runs", run_name)
-    if main and (ckpt is None or args.eval_only):
-        if os.path.exists(run_dir):
-            fail(f"{run_dir} already exists; wait a second and start again")
     if main:
+        if (ckpt is None or args.eval_only) and os.path.exists(run_dir):
+            fail(f"{run_dir} already exists; wait a second and start again")
         os.makedirs(run_dir, exist_ok=True)
 
     obs_dim, action_dim = dims_of(data, ckpt)
@@ -1141,13 +1117,10 @@ if __name__ == "__main__":
         train_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     if args.compile:
         train_model = torch.compile(train_model, backend=args.compile_backend)
-    if device.type == "cpu" and args.total_steps - step >= 100_000:  # the first minute on a CPU: say what is coming
-        seconds = seconds_per_step(train_model, diffusion, windows, obs_all, action_all, args, device, part)
-        if main:
-            print(f"note: no GPU in use: one training step takes {seconds:.2f} s here, so {args.total_steps - step:,} "
-                  f"steps would take {seconds * (args.total_steps - step) / 3600:,.0f} hours; a run sized for a CPU "
-                  f"is `bash {CPU_RECIPE}` (README, CPU recipe). Continuing as asked.")
     segment_start, segment_step = time.time(), step  # steps/s is measured between evaluations
+    # the first minute on a CPU: after 3 steps, say what a long run is in for
+    note_step = step + 3 if device.type == "cpu" and args.total_steps - step >= 100_000 else None
+    first_time, first_step = time.time(), step
     bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True, disable=not main)
     while step < args.total_steps:
         batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
@@ -1171,6 +1144,12 @@ if __name__ == "__main__":
             for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. BatchNorm statistics: copied, not averaged
                 b_ema.copy_(b)
         bar.update(1)
+        if step == note_step and main:
+            seconds = (time.time() - first_time) / (step - first_step)
+            print(f"note: no GPU in use: one training step takes {seconds:.3g} s here, so "
+                  f"{args.total_steps - first_step:,} steps would take "
+                  f"{seconds * (args.total_steps - first_step) / 3600:,.0f} hours; a run sized for a CPU is `bash "
+                  f"{CPU_RECIPE}` (README, CPU recipe). Continuing as asked.")
         if step % args.log_every == 0 or step == args.total_steps:
             sps = (step - segment_step) / (time.time() - segment_start)
             writer.add_scalar("losses/loss", mean_loss.item(), step)
@@ -1185,8 +1164,6 @@ if __name__ == "__main__":
                     bar.close()
                     fail(f"{exc} at step {step} ({kept_checkpoint()})")
             if world_size > 1:
-                import torch.distributed as dist
-
                 dist.barrier()  # the other ranks wait for rank 0's evaluation and checkpoint
     bar.close()
     if world_size > 1:
@@ -1194,8 +1171,6 @@ if __name__ == "__main__":
         if main:
             print(f"ranks agree: {agree} (the weights of all {world_size} ranks are "
                   f"{'identical' if agree else 'NOT identical'})")
-        import torch.distributed as dist
-
         dist.destroy_process_group()
     if not main:
         raise SystemExit(0)

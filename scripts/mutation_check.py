@@ -23,6 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 PUSHT = ["dit1dlnet_pusht.py", "diffusion_policy_unet.py", "diffusion_bc.py"]
 DIT_UNET = ["dit1dlnet_pusht.py", "diffusion_policy_unet.py"]  # lines DiffusionBC's one-action window changes
 ROBOMIMIC = ["dit1dlnet_robomimic.py", "diffusion_policy_unet_robomimic.py", "diffusion_bc_robomimic.py"]
+KITCHEN = ["dit1dlnet_kitchen.py", "diffusion_policy_unet_kitchen.py", "diffusion_bc_kitchen.py"]
 FAST = ["tests/test_reference_values.py", "tests/test_pusht_units.py", "tests/test_baselines_units.py"]
 LEARN = ["tests/test_learning.py"]
 EMA = ["tests/test_runs.py::test_ema_and_learning_rate_schedule_step_by_step"]
@@ -144,7 +145,7 @@ def main():
         for i in chosen:
             what, scripts, old, new, tests = MUTANTS[i - 1]
             # every script that holds the line: the named ones must, and their twins get the same bug
-            targets = [t for t in PUSHT + ROBOMIMIC if (root / t).read_text().count(old) == 1]
+            targets = [t for t in PUSHT + ROBOMIMIC + KITCHEN if (root / t).read_text().count(old) == 1]
             if not set(scripts) <= set(targets):
                 sys.exit(f"mutant {i}: the line is not in {', '.join(sorted(set(scripts) - set(targets)))} "
                          f"exactly once: {old}")

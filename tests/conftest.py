@@ -49,6 +49,13 @@ def run_script(name: str, args: list, cwd, tiny: bool = True, timeout: int = 300
     return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
 
 
+def make_importable(monkeypatch, name: str, module):
+    """Let `module` be imported by `name` (for this test): env workers are started by reference to its env_worker."""
+    monkeypatch.syspath_prepend(str(REPO))
+    monkeypatch.setitem(sys.modules, name, module)
+    return module
+
+
 def only_run_dir(cwd) -> Path:
     """The one run folder that a command made under cwd/runs."""
     runs = sorted(Path(cwd, "runs").iterdir())

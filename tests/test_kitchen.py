@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, only_run_dir, run_script
+from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, make_importable,
+                      only_run_dir, run_script)
 
 SCRIPT = "dit1dlnet_kitchen"
 KITCHEN_SCRIPTS = (SCRIPT, "diffusion_policy_unet_kitchen", "diffusion_bc_kitchen")
@@ -149,10 +150,7 @@ def test_joint_targets_are_the_envs_own_servo_commands(kit, dataset):
 
 @pytest.fixture
 def importable_kit(kit, monkeypatch):
-    """The script, importable by name: env workers are started by reference to its env_worker."""
-    monkeypatch.syspath_prepend(str(REPO))
-    monkeypatch.setitem(sys.modules, SCRIPT, kit)
-    return kit
+    return make_importable(monkeypatch, SCRIPT, kit)
 
 
 def test_the_evaluation_env_replays_the_expert_from_its_joint_targets(importable_kit, dataset):

@@ -5,7 +5,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import h5py  # required packages are imported, not importorskip-ed: a broken install fails loudly
@@ -14,7 +13,8 @@ import pytest
 import robosuite
 import torch
 
-from conftest import NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, only_run_dir, run_script
+from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, make_importable,
+                      only_run_dir, run_script)
 
 SCRIPT = "dit1dlnet_robomimic"
 # Every script of the robomimic family: DiT1dLnet and the two baselines.
@@ -353,10 +353,7 @@ def test_a_simulator_error_ends_its_episode_as_a_failure(rm):
 
 @pytest.fixture
 def importable_rm(rm, monkeypatch):
-    """The script, importable by name: env workers are started by reference to its env_worker."""
-    monkeypatch.syspath_prepend(str(REPO))
-    monkeypatch.setitem(sys.modules, SCRIPT, rm)
-    return rm
+    return make_importable(monkeypatch, SCRIPT, rm)
 
 
 @pytest.fixture

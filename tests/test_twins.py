@@ -134,7 +134,7 @@ def test_every_shared_definition_is_identical_unless_allowed(defs):
                  "DiT1dLnet", "DiTBlock", "ChiResidualBlock", "RobosuiteVectorEnv", "env_worker", "make_env",
                  "load_robomimic_hdf5", "delta_to_absolute_actions", "__main__", "KitchenVectorEnv",
                  "load_minari_hdf5", "task_metrics", "data_roots", "read_array", "init_distributed", "global_mean",
-                 "ranks_agree", "NoWriter", "seconds_per_step"):
+                 "ranks_agree", "NoWriter"):
         assert must in compared, must
 
 
