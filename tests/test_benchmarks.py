@@ -95,3 +95,27 @@ def test_results_table_gives_kitchen_runs_the_p_table(tmp_path):
         in proc.stdout
     assert "| kitchen-complete | kitchen_x | 0 | - | 3 | 0.463 ± 0.000 | 0.050 ± 0.000 | 0.525 ± 0.000 |" \
         in proc.stdout
+
+
+def test_plot_ablations_draws_the_mean_of_each_variants_best_evaluations(tmp_path):
+    # two seeds of the full model and one of only-DiT; MAX is the best evaluation of each run, then the mean
+    runs = {"pusht__evidence_dit1dlnet__0__1": [0.5, 0.9, 0.8], "pusht__evidence_dit1dlnet__1__2": [0.6, 0.7, 0.7],
+            "pusht__evidence_only_dit__0__3": [0.2, 0.4, 0.3]}
+    for name, scores in runs.items():
+        (tmp_path / name).mkdir()
+        evaluations = [{"step": 10 * (i + 1), "score": s, "success_rate": s / 2, "eval_states": "dp"}
+                       for i, s in enumerate(scores)]
+        (tmp_path / name / "eval.json").write_text(json.dumps({"evaluations": evaluations}))
+    out = tmp_path / "bars.png"
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "plot_ablations.py"),
+                           *[str(tmp_path / n) for n in runs], "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    lines = [line for line in proc.stdout.splitlines() if "MAX score" in line]
+    # (0.9 + 0.7) / 2 = 0.8, sample std of (0.9, 0.7) = 0.141; success halves both
+    assert lines[0] == "full: MAX score 0.800 ± 0.141, MAX success 0.400 ± 0.071 (2 seeds)", lines
+    assert lines[1] == "only DiT: MAX score 0.400 ± 0.000, MAX success 0.200 ± 0.000 (1 seeds)", lines
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "plot_ablations.py"), str(tmp_path / "none")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "error:" in proc.stderr
