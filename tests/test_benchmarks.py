@@ -119,3 +119,38 @@ def test_plot_ablations_draws_the_mean_of_each_variants_best_evaluations(tmp_pat
     proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "plot_ablations.py"), str(tmp_path / "none")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "error:" in proc.stderr
+
+
+def test_robomimic_demo_stats_against_analytic_motions(tmp_path):
+    """Lengths, jerk and idle fraction of hand-made demos whose values are known in closed form."""
+    import h5py
+    import numpy as np
+
+    path = tmp_path / "mh.hdf5"
+    t = np.arange(20, dtype=np.float64)
+    line = np.stack([0.01 * t, 0 * t, 0 * t], 1)  # constant velocity: no jerk, never idle
+    cubic = np.stack([1e-4 * t ** 3, 0 * t, 0 * t], 1)  # third difference 6e-4 m every step
+    paused = np.concatenate([line[:10], np.repeat(line[9:10], 10, 0)])  # moves for 9 steps, then holds for 10
+    with h5py.File(path, "w") as f:
+        for i, p in enumerate((line, cubic, paused)):
+            actions = np.zeros((len(p), 7))
+            actions[:, :3] = p
+            f.create_dataset(f"data/demo_{i}/actions_abs", data=actions)
+        f.create_dataset("mask/better", data=np.array([b"demo_0", b"demo_1"]))
+        f.create_dataset("mask/worse", data=np.array([b"demo_2"]))
+    out = tmp_path / "stats.json"
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "robomimic_demo_stats.py"), str(path),
+                           "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    stats = json.loads(out.read_text())[str(path)]
+    assert stats["all"]["demos"] == 3 and stats["all"]["length_mean"] == 20
+    assert stats["better"]["demos"] == 2 and "okay" not in stats
+    # better: jerk of the line 0 and of the cubic 6e-4 / 0.05^3 = 4.8 m/s^3; the line is never idle, the cubic's
+    # first two steps (1e-4 and 7e-4 m) are under 1 mm: idle (0 + 2/19) / 2
+    assert abs(stats["better"]["jerk_mean"] - (0 + 4.8) / 2) < 1e-9
+    assert abs(stats["better"]["idle_mean"] - 1 / 19) < 1e-12
+    # worse: 10 of its 19 steps hold still
+    assert abs(stats["worse"]["idle_mean"] - 10 / 19) < 1e-12
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "robomimic_demo_stats.py"),
+                           str(tmp_path / "missing.hdf5")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.startswith("error:")
