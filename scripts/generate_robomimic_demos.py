@@ -33,8 +33,9 @@ Stored actions
 Expert status (measured at nice 19 on a shared 2-core machine; commands and times in docs/robomimic_data.md)
   * lift: 20/20 attempts succeeded (ph), 12/12 (mh).   * can: 10/10 (ph), 6/6 (mh).
   * square: 10/10 (ph), 6/6 (mh).
-  * transport (two Pandas, lid off, trash to the trash bin, hammer handed over and dropped in the target bin):
-    works only PARTLY: 10 kept of 13 attempts (0.77) for ph, 6 of 7 (0.86) for mh; failures are discarded.
+  * transport (two Pandas, lid off, trash to the trash bin, hammer handed over and lowered into the target bin),
+    capped at the 700 steps an evaluation episode gets: ph works (see docs/robomimic_data.md for the measured rate);
+    mh does NOT yet: its slower, noisier operators keep only about 5 of 12 attempts within the 700 steps.
   * tool_hang: NO expert (the frame must be stood upright with a tilted wrist and inserted into a ~1 cm hole);
     `--task tool_hang` exits with an error instead of writing anything.
 
@@ -188,6 +189,17 @@ class Arm:
                 break
             yield self.action()
 
+    def wait_still(self, body: int, tol: float = 0.001, max_steps: int = 40) -> Iterator[np.ndarray]:
+        """Hold the command until `body` (e.g. a carried object swinging in the hand) moves less than `tol` metres
+        in one step."""
+        last = self.env.sim.data.body_xpos[body].copy()
+        for _ in range(max_steps):
+            yield self.action()
+            now = self.env.sim.data.body_xpos[body].copy()
+            if np.linalg.norm(now - last) < tol:
+                break
+            last = now
+
     def grasp(self, steps: int = 10) -> Iterator[np.ndarray]:
         """Close the gripper; a hesitant operator sometimes lets go, backs off 3 cm and grasps again."""
         yield from self.hold(steps, CLOSED)
@@ -297,71 +309,107 @@ def in_parallel(arms: List[Arm], *plans) -> Iterator[np.ndarray]:
         yield np.concatenate(actions)
 
 
-def pick(env, arm: Arm, pos_fn, rot, lift_to: float, approach: float = 0.10) -> Iterator[np.ndarray]:
-    """Top-down pick: above, down to pos_fn() (read again just before descending), close, up to z = lift_to."""
-    yield from arm.move(pos_fn() + [0, 0, approach], rot, OPEN, steps=30)
-    yield from arm.move(pos_fn(), steps=20)
+def pick(env, arm: Arm, pos_fn, rot, lift_to: float, approach: float = 0.10, steps: int = 20) -> Iterator[np.ndarray]:
+    """Top-down pick: above, down to pos_fn() (read again just before descending), close, up to z = lift_to.
+    `steps` sets the pace of the approach; the descent and the lift take 60% of it."""
+    yield from arm.move(pos_fn() + [0, 0, approach], rot, OPEN, steps=steps)
+    yield from arm.move(pos_fn(), steps=round(0.6 * steps))
     yield from arm.grasp()
-    yield from arm.move([arm.pos[0], arm.pos[1], lift_to], steps=20)
+    yield from arm.move([arm.pos[0], arm.pos[1], lift_to], steps=round(0.6 * steps))
 
 
-def place(arm: Arm, xy, z: float, carry_z: float) -> Iterator[np.ndarray]:
-    yield from arm.move([xy[0], xy[1], carry_z], steps=40)
+def place(arm: Arm, xy, z: float, carry_z: float, steps: int = 30) -> Iterator[np.ndarray]:
+    """Carry to above xy at carry_z, lower to z, let go and rise back to carry_z (clear of the bin walls)."""
+    yield from arm.move([xy[0], xy[1], carry_z], steps=steps)
     yield from arm.settle()
-    yield from arm.move([xy[0], xy[1], z], steps=20)
+    yield from arm.move([xy[0], xy[1], z], steps=round(0.5 * steps))
     yield from arm.release()
-    yield from arm.move([arm.pos[0], arm.pos[1], carry_z], steps=20)
+    yield from arm.move([xy[0], xy[1], carry_z], steps=round(0.4 * steps))
 
 
 def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     """robot0 (y < 0) lifts the lid off the start bin and hands the hammer over the gap to robot1 (y > 0), which
-    first moves the trash cube from the target bin to the trash bin and finally drops the hammer in the target bin."""
+    first moves the trash cube from the target bin to the trash bin and finally drops the hammer in the target bin.
+    The two arms work in parallel wherever the task allows it, so the proficient plan takes about 400 of the 700
+    steps that an evaluation episode is allowed."""
     a0, a1 = arms
     tr = env.transport
     sim = env.sim
     bins = {n: sim.data.body_xpos[sim.model.body_name2id(tr.objects[n].root_body)].copy()
             for n in ("start_bin", "target_bin", "trash_bin")}
-    carry = 1.10  # above the bin walls (top at z = 0.95)
+    carry = 1.05  # above the bin walls (top at z = 0.95) with the lid or the cube in the hand
     handle_rot = sim.data.geom_xmat[tr.lid_handle_geom_ids[0]].reshape(3, 3)
     lid_rot = down(grip_yaw(a0, np.arctan2(handle_rot[1, 0], handle_rot[0, 0])))
     trash_rot = down(grip_yaw(a1, body_yaw(env, tr.trash_body_id), np.pi / 2))
     lid_aside = [-0.20, bins["start_bin"][1]]  # empty table next to the start bin
-    # 1. In parallel: lid off and aside (robot0), trash into the trash bin (robot1).
+    handover = np.array([0.0, -0.02, 1.10])  # where robot0 holds the hammer's centre, over the gap between tables
+    # 1. In parallel: lid off and aside (robot0), trash into the trash bin (robot1), which then waits above the
+    # handover point.
     yield from in_parallel(
         arms,
         chain(pick(env, a0, lambda: tr.lid_handle_pos - [0, 0, 0.005], lid_rot, carry),
               place(a0, lid_aside, 0.86, carry)),
         chain(pick(env, a1, lambda: sim.data.body_xpos[tr.trash_body_id].copy(), trash_rot, carry),
-              place(a1, bins["trash_bin"][:2], 0.90, carry)))
-    # 2. robot0 picks the hammer by the handle, just on the head side of its middle (the handle is the body's z axis,
-    # the head at +z), turns it so the handle's free end points at robot1 (+y), and holds it over the gap.
+              place(a1, bins["trash_bin"][:2], 0.90, carry),
+              a1.move(handover + [0, 0.25, 0.12], down(a1.yaw0), steps=30)))
+    # 2. robot0 picks the hammer by the handle near its middle (the handle is the body's z axis), turns it so that
+    # the head points at robot1 (+y), and holds it over the gap.
     pay = tr.payload_body_id
+
     def hammer_axis():
         return sim.data.body_xmat[pay].reshape(3, 3)[:, 2].copy()
     axis = hammer_axis()
-    grasp0 = lambda: sim.data.body_xpos[pay] + 0.03 * hammer_axis()
+    grasp0 = lambda: sim.data.body_xpos[pay] + 0.03 * hammer_axis()  # noqa: E731
     rot0 = down(grip_yaw(a0, np.arctan2(axis[1], axis[0]) + np.pi / 2))
-    yield from in_parallel(arms, pick(env, a0, grasp0, rot0, carry),
-                           a1.move([0.0, 0.30, carry], down(a1.yaw0), OPEN, steps=40))
+    yield from in_parallel(arms, pick(env, a0, grasp0, rot0, 1.10, approach=0.15, steps=30))
     axis = hammer_axis()
-    turn = wrap(np.pi / 2 - np.arctan2(-axis[1], -axis[0]))  # -axis (towards the handle end) -> +y
-    centre = sim.data.body_xpos[pay].copy()
-    offset = rot_z(turn) @ (centre - a0.eef()[0])
-    handover = np.array([0.0, -0.02, carry])  # where the hammer's centre is held
+    turn = wrap(np.pi / 2 - np.arctan2(-axis[1], -axis[0]))  # -axis (towards the head) -> +y
+    offset = rot_z(turn) @ (sim.data.body_xpos[pay] - a0.eef()[0])
     yield from in_parallel(arms, chain(a0.move(handover - offset, rot_z(turn) @ a0.rot, steps=50), a0.settle()))
-    # 3. robot1 grasps the handle near its free end, robot0 lets go and backs off.
+    # 3. robot1 grasps the handle next to the head, robot0 lets go and backs off, then robot1 lifts the hammer
+    # high: held near one end it hangs from the fingers like a pendulum, its far end about 17 cm below the hand.
     axis = hammer_axis()
     grasp1 = sim.data.body_xpos[pay] - 0.07 * axis
     rot1 = down(grip_yaw(a1, np.arctan2(axis[1], axis[0]) + np.pi / 2))
-    yield from in_parallel(arms, None, chain(a1.move(grasp1 + [0, 0, 0.08], rot1, OPEN, steps=30),
-                                             a1.move(grasp1, steps=20), a1.settle(), a1.grasp()))
-    yield from in_parallel(arms, chain(a0.release(), a0.move(a0.pos + [0, -0.15, 0.05], steps=20)))
-    # 4. robot1 lowers the hammer into the target bin.
-    centre = sim.data.body_xpos[pay].copy()
-    offset = centre - a1.eef()[0]
+    yield from in_parallel(arms, None, chain(a1.move(grasp1 + [0, 0, 0.06], rot1, OPEN, steps=25),
+                                             a1.move(grasp1, steps=15), a1.settle(), a1.grasp()))
+    yield from in_parallel(arms, chain(a0.release(12), a0.move(a0.pos + [0, 0, 0.06], steps=10, pause=False),
+                                       a0.move(a0.pos + [0, -0.12, 0.06], steps=12)))
+    # 4. robot1 carries it high over the target bin, waits for the swing to die down, re-centres it over the bin from
+    # the hammer's measured position (closed loop, as for the square nut), lowers it until its lowest point touches
+    # the bin floor, and lets go.
+    high = 1.30  # the hanging hammer's lowest point clears the bin walls
     target = bins["target_bin"]
-    yield from in_parallel(arms, None, place(a1, target[:2] - offset[:2], 0.87 - offset[2], carry))
-    yield from in_parallel(arms, a0.hold(10), a1.hold(10))
+    offset = sim.data.body_xpos[pay] - a1.eef()[0]
+    yield from in_parallel(arms, None, chain(a1.move([a1.pos[0], a1.pos[1], high], steps=25),
+                                             a1.move([target[0] - offset[0], target[1] - offset[1], high], steps=35),
+                                             a1.settle(), a1.wait_still(pay)))
+    for _ in range(3):
+        error = target[:2] - sim.data.body_xpos[pay][:2]
+        if np.abs(error).max() < 0.01:
+            break
+        yield from in_parallel(arms, None, chain(a1.move(a1.pos + [error[0], error[1], 0], steps=10, pause=False),
+                                                 a1.settle(), a1.wait_still(pay)))
+    base = tr.target_bin_base_geom_ids[0]
+    floor = sim.data.geom_xpos[base][2] + sim.model.geom_size[base][2]
+    drop = lowest_point(sim, pay) - (floor - 0.01)
+    yield from in_parallel(arms, None, chain(a1.move(a1.pos - [0, 0, drop], steps=25), a1.release(),
+                                             a1.move(a1.pos + [0, 0, 0.10], steps=10)))
+    yield from in_parallel(arms, a0.hold(5), a1.hold(5))
+
+
+def lowest_point(sim, body: int) -> float:
+    """World z of the lowest point of a body's collision geoms (boxes exactly, other shapes by their bounding
+    sphere)."""
+    m, d = sim.model, sim.data
+    low = np.inf
+    for gid in np.flatnonzero((m.geom_bodyid == body) & (m.geom_contype > 0)):
+        if m.geom_type[gid] == 6:  # box: its eight corners
+            corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T * m.geom_size[gid]
+            low = min(low, float((d.geom_xpos[gid][2] + corners @ d.geom_xmat[gid].reshape(3, 3)[2]).min()))
+        else:
+            low = min(low, float(d.geom_xpos[gid][2] - m.geom_rbound[gid]))
+    return low
 
 
 # Tasks accepted on the command line that have no scripted expert (yet), with the reason.
@@ -375,16 +423,20 @@ NO_EXPERT = {
 class Task:
     env_name: str
     expert: Callable
-    max_steps: int  # episode cap (at 20 Hz)
+    max_steps: int  # episode cap (at 20 Hz): an episode not solved by then is a failed attempt
     robots: object = "Panda"
     extra_kwargs: Dict = field(default_factory=dict)
+    # How much of an mh operator's extra slowness (speed - 1, and the speed jitter) applies on this task; 1 for the
+    # short tasks. Transport's proficient plan already takes ~500 of the 700 steps an evaluation allows, so its
+    # operators differ in pace by a quarter as much, and in noise, pauses and regrasps as much as elsewhere.
+    mh_pace: float = 1.0
 
 
 TASKS: Dict[str, Task] = {
     "lift": Task("Lift", expert_lift, 400),
     "can": Task("PickPlaceCan", expert_can, 600),
     "square": Task("NutAssemblySquare", expert_square, 700),
-    "transport": Task("TwoArmTransport", expert_transport, 1200, robots=["Panda", "Panda"]),
+    "transport": Task("TwoArmTransport", expert_transport, 700, robots=["Panda", "Panda"], mh_pace=0.25),
 }
 
 
@@ -453,7 +505,7 @@ def rollout(env, task: Task, op: Operator, rng: np.random.Generator) -> Optional
     """Run the expert once; return the recorded episode if it ends in success, else None."""
     obs = env.reset()
     keys = obs_keys(env)
-    speed = op.speed * (1 + rng.uniform(-op.speed_jitter, op.speed_jitter))
+    speed = (1 + (op.speed - 1) * task.mh_pace) * (1 + rng.uniform(-1, 1) * op.speed_jitter * task.mh_pace)
     arms = [Arm(env, i, op, rng, speed) for i in range(len(env.robots))]
     plan = task.expert(env, arms)
     ep = dict(states=[], actions_abs=[], actions=[], rewards=[], dones=[], obs=[], next_obs=[])

@@ -133,3 +133,30 @@ def test_missing_file_is_a_clean_error(tmp_path):
     proc = run("--validate", tmp_path / "nope.hdf5", timeout=120)
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     assert [line for line in proc.stderr.splitlines() if line.startswith("error:")], proc.stderr
+
+
+def test_lowest_point_of_the_resting_hammer_is_the_bin_floor():
+    """The transport expert lowers the hammer until its lowest point reaches the target bin's floor. At reset the
+    hammer lies in the start bin, so MuJoCo's contact solution is the reference: its lowest point must sit on that
+    bin's floor (the top face of the base geom), within the contact margin, and a lifted copy must read higher."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    try:
+        import generate_robomimic_demos as g
+    finally:
+        sys.path.remove(str(SCRIPT.parent))
+    task = g.TASKS["transport"]
+    env = g.make_env(task.env_name, g.env_kwargs_for(task), seed=0)
+    env.reset()
+    for _ in range(20):  # let the hammer settle on the floor
+        env.sim.step()
+    env.sim.forward()
+    tr, sim = env.transport, env.sim
+    base = sim.model.geom_name2id(tr.start_bin.base_geoms[0])
+    floor = sim.data.geom_xpos[base][2] + sim.model.geom_size[base][2]
+    low = g.lowest_point(sim, tr.payload_body_id)
+    assert abs(low - floor) < 0.003, (low, floor)
+    joint = sim.model.body_jntadr[tr.payload_body_id]
+    qpos = sim.model.jnt_qposadr[joint]
+    sim.data.qpos[qpos + 2] += 0.05  # the free joint's z
+    sim.forward()
+    assert abs(g.lowest_point(sim, tr.payload_body_id) - (low + 0.05)) < 1e-6
