@@ -329,9 +329,9 @@ def place(arm: Arm, xy, z: float, carry_z: float, steps: int = 30) -> Iterator[n
 
 def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     """robot0 (y < 0) lifts the lid off the start bin and hands the hammer over the gap to robot1 (y > 0), which
-    first moves the trash cube from the target bin to the trash bin and finally drops the hammer in the target bin.
-    The two arms work in parallel wherever the task allows it, so the proficient plan takes about 400 of the 700
-    steps that an evaluation episode is allowed."""
+    first moves the trash cube from the target bin to the trash bin and finally lowers the hammer into the target
+    bin. The two arms work in parallel wherever the task allows it; the proficient plan takes about 500 (483-551
+    measured) of the 700 steps that an evaluation episode is allowed."""
     a0, a1 = arms
     tr = env.transport
     sim = env.sim
