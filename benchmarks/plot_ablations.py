@@ -17,9 +17,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import tyro  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from results_table import aggregate  # noqa: E402
+from results_table import aggregate  # noqa: E402  (this folder is on sys.path when the script runs)
 
 LABELS = {"evidence_dit1dlnet": "full", "evidence_only_dit": "only DiT", "evidence_only_cnn": "only CNN1d",
           "evidence_film_shift": "FiLM shift", "evidence_single_residual": "single residual",

@@ -10,6 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from conftest import load_script
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "generate_robomimic_demos.py"
@@ -139,11 +140,7 @@ def test_lowest_point_of_the_resting_hammer_is_the_bin_floor():
     """The transport expert lowers the hammer until its lowest point reaches the target bin's floor. At reset the
     hammer lies in the start bin, so MuJoCo's contact solution is the reference: its lowest point must sit on that
     bin's floor (the top face of the base geom), within the contact margin, and a lifted copy must read higher."""
-    sys.path.insert(0, str(SCRIPT.parent))
-    try:
-        import generate_robomimic_demos as g
-    finally:
-        sys.path.remove(str(SCRIPT.parent))
+    g = load_script("generate_robomimic_demos", SCRIPT)
     task = g.TASKS["transport"]
     env = g.make_env(task.env_name, g.env_kwargs_for(task), seed=0)
     env.reset()
