@@ -30,14 +30,13 @@ Stored actions
   * env_args stores the kwargs passed to robosuite.make, so its controller is the ABSOLUTE one (matches
     actions_abs). To roll out a policy trained on `actions`, set input_type "delta" and input_ref_frame "base".
 
-Expert status (measured at nice 19 on a shared 2-core machine; commands and times in docs/robomimic_data.md)
+Expert status (measured on a shared 2-core machine; commands and times in docs/robomimic_data.md)
   * lift: 20/20 attempts succeeded (ph), 12/12 (mh).   * can: 10/10 (ph), 6/6 (mh).
   * square: 10/10 (ph), 6/6 (mh).
   * transport (two Pandas, lid off, trash to the trash bin, hammer handed over and lowered into the target bin),
-    capped at the 700 steps an evaluation episode gets: ph works (see docs/robomimic_data.md for the measured rate);
-    mh does NOT yet: its slower, noisier operators keep only about 5 of 12 attempts within the 700 steps.
-  * tool_hang: NO expert (the frame must be stood upright with a tilted wrist and inserted into a ~1 cm hole);
-    `--task tool_hang` exits with an error instead of writing anything.
+    capped at the 700 steps an evaluation episode gets: 20/21 (ph, seed 2), 24/26 (mh, seed 1).
+  * tool_hang (frame stood up with a tilted wrist and pushed into the stand, tool swung onto the frame's hook),
+    capped at 700 steps: 20/21 (ph, seed 1).
 
 Reproducibility: `--seed` seeds the env's own rng (object placement and the robot's initial joint noise; passed to
 robosuite.make as `seed`), the global numpy rng and the operator noise, so the same command gives the same file.
@@ -46,7 +45,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from itertools import chain
 from pathlib import Path
 from typing import Callable, Dict, Iterator, List, Literal, Optional
@@ -183,7 +182,9 @@ class Arm:
             yield self.action()
 
     def settle(self, tol: float = 0.004, max_steps: int = 30) -> Iterator[np.ndarray]:
-        """Hold the command until the hand is within `tol` metres of it (the arm lags behind moving targets)."""
+        """Hold the command until the hand is within `tol` metres of it (the arm lags behind moving targets). A noisy
+        operator's hand never gets closer than its own tremor: the tolerance grows by 2.5 times the noise's std."""
+        tol = tol + 2.5 * self.op.noise_pos
         for _ in range(max_steps):
             if np.linalg.norm(self.eef()[0] - self.pos) < tol:
                 break
@@ -327,11 +328,28 @@ def place(arm: Arm, xy, z: float, carry_z: float, steps: int = 30) -> Iterator[n
     yield from arm.move([xy[0], xy[1], carry_z], steps=round(0.4 * steps))
 
 
+def checked_grasp(env, arm: Arm, robot: int, obj, approach_pos_fn, tries: int = 3) -> Iterator[np.ndarray]:
+    """Descend to approach_pos_fn(), close, and check (closed loop, from the simulator's contacts) that both finger
+    pads touch `obj`; if not, open, rise 5 cm and try again from the object's pose at that moment, as an operator
+    who sees a bad grip would. After `tries` misses the plan goes on and the episode fails on its own."""
+    gripper = env.robots[robot].gripper["right"]
+    for _ in range(tries):
+        yield from arm.move(approach_pos_fn(), steps=15)
+        yield from arm.settle()
+        yield from arm.grasp()
+        if env._check_grasp(gripper, obj):
+            return
+        yield from arm.release(8)
+        yield from arm.move(arm.pos + [0, 0, 0.05], steps=8, pause=False)
+
+
 def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     """robot0 (y < 0) lifts the lid off the start bin and hands the hammer over the gap to robot1 (y > 0), which
     first moves the trash cube from the target bin to the trash bin and finally lowers the hammer into the target
-    bin. The two arms work in parallel wherever the task allows it; the proficient plan takes about 500 (483-551
-    measured) of the 700 steps that an evaluation episode is allowed."""
+    bin. The two arms work in parallel wherever the task allows it: robot0 takes the lid off, picks the hammer and
+    brings it to the handover point while robot1 clears the trash; robot1 starts carrying the hammer away as soon as
+    robot0's fingers are open and clear. The proficient plan takes about 430 of the 700 steps an evaluation episode
+    is allowed (docs/robomimic_data.md has the measured lengths)."""
     a0, a1 = arms
     tr = env.transport
     sim = env.sim
@@ -340,50 +358,63 @@ def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     carry = 1.05  # above the bin walls (top at z = 0.95) with the lid or the cube in the hand
     handle_rot = sim.data.geom_xmat[tr.lid_handle_geom_ids[0]].reshape(3, 3)
     lid_rot = down(grip_yaw(a0, np.arctan2(handle_rot[1, 0], handle_rot[0, 0])))
-    trash_rot = down(grip_yaw(a1, body_yaw(env, tr.trash_body_id), np.pi / 2))
     lid_aside = [-0.20, bins["start_bin"][1]]  # empty table next to the start bin
     handover = np.array([0.0, -0.02, 1.10])  # where robot0 holds the hammer's centre, over the gap between tables
-    # 1. In parallel: lid off and aside (robot0), trash into the trash bin (robot1), which then waits above the
-    # handover point.
-    yield from in_parallel(
-        arms,
-        chain(pick(env, a0, lambda: tr.lid_handle_pos - [0, 0, 0.005], lid_rot, carry),
-              place(a0, lid_aside, 0.86, carry)),
-        chain(pick(env, a1, lambda: sim.data.body_xpos[tr.trash_body_id].copy(), trash_rot, carry),
-              place(a1, bins["trash_bin"][:2], 0.90, carry),
-              a1.move(handover + [0, 0.25, 0.12], down(a1.yaw0), steps=30)))
-    # 2. robot0 picks the hammer by the handle near its middle (the handle is the body's z axis), turns it so that
-    # the head points at robot1 (+y), and holds it over the gap.
     pay = tr.payload_body_id
+    hammer = tr.objects["payload"]
 
-    def hammer_axis():
+    def hammer_axis():  # the handle is the body's z axis; the head is at its +z end
         return sim.data.body_xmat[pay].reshape(3, 3)[:, 2].copy()
+
+    def robot0_plan():
+        """Lid off and aside, then the hammer by the handle at its centre of mass (5 cm from the head: held
+        anywhere else the heavy head tips it in the fingers), turned so that the handle's free end points at robot1
+        (+y), to the handover point over the gap."""
+        yield from pick(env, a0, lambda: tr.lid_handle_pos - [0, 0, 0.005], lid_rot, carry)
+        yield from place(a0, lid_aside, 0.86, carry)
+        grasp0 = lambda: sim.data.xipos[pay].copy()  # noqa: E731  (the body's centre of mass, world frame)
+        axis = hammer_axis()
+        rot0 = down(grip_yaw(a0, np.arctan2(axis[1], axis[0]) + np.pi / 2))
+        yield from a0.move(grasp0() + [0, 0, 0.15], rot0, OPEN, steps=30)  # 15 cm up: clear of the bin's walls
+        yield from checked_grasp(env, a0, 0, hammer, grasp0)
+        yield from a0.move([a0.pos[0], a0.pos[1], 1.10], steps=18)
+        axis = hammer_axis()
+        turn = wrap(np.pi / 2 - np.arctan2(-axis[1], -axis[0]))  # -axis (towards the handle's end) -> +y
+        offset = rot_z(turn) @ (sim.data.body_xpos[pay] - a0.eef()[0])
+        yield from a0.move(handover - offset, rot_z(turn) @ a0.rot, steps=50)
+        yield from a0.settle()
+
+    def robot1_plan():
+        """Trash cube into the trash bin (picked again from where it lies if it missed), then wait 25 cm clear of
+        the handover point (it would block robot0)."""
+        for _ in range(2):
+            trash_rot = down(grip_yaw(a1, body_yaw(env, tr.trash_body_id), np.pi / 2))
+            yield from pick(env, a1, lambda: sim.data.body_xpos[tr.trash_body_id].copy(), trash_rot, carry)
+            yield from place(a1, bins["trash_bin"][:2], 0.90, carry)
+            if tr.trash_in_trash_bin:
+                break
+        yield from a1.move(handover + [0, 0.25, 0.12], down(a1.yaw0), steps=30)
+
+    # 1. Both arms at once.
+    yield from in_parallel(arms, robot0_plan(), robot1_plan())
+    # 2. robot1 grasps the handle 3 cm from its free end and checks its grip before robot0 lets go.
     axis = hammer_axis()
-    grasp0 = lambda: sim.data.body_xpos[pay] + 0.03 * hammer_axis()  # noqa: E731
-    rot0 = down(grip_yaw(a0, np.arctan2(axis[1], axis[0]) + np.pi / 2))
-    yield from in_parallel(arms, pick(env, a0, grasp0, rot0, 1.10, approach=0.15, steps=30))
-    axis = hammer_axis()
-    turn = wrap(np.pi / 2 - np.arctan2(-axis[1], -axis[0]))  # -axis (towards the head) -> +y
-    offset = rot_z(turn) @ (sim.data.body_xpos[pay] - a0.eef()[0])
-    yield from in_parallel(arms, chain(a0.move(handover - offset, rot_z(turn) @ a0.rot, steps=50), a0.settle()))
-    # 3. robot1 grasps the handle next to the head, robot0 lets go and backs off, then robot1 lifts the hammer
-    # high: held near one end it hangs from the fingers like a pendulum, its far end about 17 cm below the hand.
-    axis = hammer_axis()
-    grasp1 = sim.data.body_xpos[pay] - 0.07 * axis
+    grasp1 = lambda: sim.data.body_xpos[pay] - 0.07 * hammer_axis()  # noqa: E731
     rot1 = down(grip_yaw(a1, np.arctan2(axis[1], axis[0]) + np.pi / 2))
-    yield from in_parallel(arms, None, chain(a1.move(grasp1 + [0, 0, 0.06], rot1, OPEN, steps=25),
-                                             a1.move(grasp1, steps=15), a1.settle(), a1.grasp()))
-    yield from in_parallel(arms, chain(a0.release(12), a0.move(a0.pos + [0, 0, 0.06], steps=10, pause=False),
-                                       a0.move(a0.pos + [0, -0.12, 0.06], steps=12)))
-    # 4. robot1 carries it high over the target bin, waits for the swing to die down, re-centres it over the bin from
-    # the hammer's measured position (closed loop, as for the square nut), lowers it until its lowest point touches
-    # the bin floor, and lets go.
+    yield from in_parallel(arms, None, chain(a1.move(grasp1() + [0, 0, 0.06], rot1, OPEN, steps=25),
+                                             checked_grasp(env, a1, 1, hammer, grasp1)))
+    # 3. robot0 opens and rises out of the way; then robot1 lifts the hammer high while robot0 backs off. Held near
+    # one end it hangs from the fingers like a pendulum, its far end about 17 cm below the hand.
+    yield from in_parallel(arms, chain(a0.release(12), a0.move(a0.pos + [0, 0, 0.06], steps=10, pause=False)))
     high = 1.30  # the hanging hammer's lowest point clears the bin walls
     target = bins["target_bin"]
     offset = sim.data.body_xpos[pay] - a1.eef()[0]
-    yield from in_parallel(arms, None, chain(a1.move([a1.pos[0], a1.pos[1], high], steps=25),
-                                             a1.move([target[0] - offset[0], target[1] - offset[1], high], steps=35),
-                                             a1.settle(), a1.wait_still(pay)))
+    yield from in_parallel(arms, a0.move(a0.pos + [0, -0.12, 0], steps=12),
+                           chain(a1.move([a1.pos[0], a1.pos[1], high], steps=25),
+                                 a1.move([target[0] - offset[0], target[1] - offset[1], high], steps=35),
+                                 a1.settle(), a1.wait_still(pay)))
+    # 4. robot1 re-centres the hammer over the bin from its measured position (closed loop, as for the square nut),
+    # lowers it until its lowest point touches the bin floor, and lets go.
     for _ in range(3):
         error = target[:2] - sim.data.body_xpos[pay][:2]
         if np.abs(error).max() < 0.01:
@@ -396,6 +427,116 @@ def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     yield from in_parallel(arms, None, chain(a1.move(a1.pos - [0, 0, drop], steps=25), a1.release(),
                                              a1.move(a1.pos + [0, 0, 0.10], steps=10)))
     yield from in_parallel(arms, a0.hold(5), a1.hold(5))
+
+
+def stand_up_rotation(arm: Arm, axis_now: np.ndarray, approach_to: float) -> np.ndarray:
+    """Hand orientation that turns a held object's `axis_now` (perpendicular to the closing axis) to point straight
+    up: a 90-degree turn about the fingers' closing axis, then a turn about world z that points the hand (its
+    approach axis, horizontal by then) along the world direction `approach_to` (radians)."""
+    c = arm.rot[:, 0] / np.linalg.norm(arm.rot[:, 0])  # closing axis: the grip site's x
+    up = np.array([0.0, 0.0, 1.0])
+    theta = np.arctan2(np.dot(np.cross(axis_now, up), c), np.dot(axis_now, up))
+    turn = Rotation.from_rotvec(c * theta).as_matrix()
+    approach = turn @ arm.rot[:, 2]
+    return rot_z(approach_to - np.arctan2(approach[1], approach[0])) @ turn @ arm.rot
+
+
+def centre_on(arm: Arm, point_fn, target_xy, tol: float, tries: int, steps: int = 10) -> Iterator[np.ndarray]:
+    """Closed loop: move the hand by the xy error between point_fn() (a point of the held object) and target_xy
+    until it is below tol metres or the tries run out."""
+    for _ in range(tries):
+        yield from arm.settle(tol=0.001, max_steps=15)
+        error = np.asarray(target_xy)[:2] - point_fn()[:2]
+        if np.abs(error).max() < tol:
+            return
+        yield from arm.move(arm.pos + [error[0], error[1], 0], steps=steps, pause=False)
+
+
+def expert_tool_hang(env, arms: List[Arm]) -> Iterator[np.ndarray]:
+    """1. The frame (an L-shaped rod lying on the table) is grasped top-down at its grip, stood upright by a
+    90-degree turn of the wrist (the hand ends up horizontal, pointing along -y), centred over the stand's mount
+    from the measured tip position and pushed down into it (about 2 mm of clearance on each side).
+    2. The tool is grasped top-down at its grip and held flat with its big hole around the hook's upturned tip, at
+    the free end of the frame's top bar; then the hand swings the handle down through 90 degrees about the
+    horizontal axis across the bar while the hole slides 1.5 cm along the bar, so that the bar ends up through the
+    hole; the hand lets go and backs away. The end of the bar, with its upturned tip, is taller (2.0 cm) than the
+    hole (1.96 cm across its flats): the hole cannot be slid straight on, it must go over the tip and swing."""
+    arm = arms[0]
+    sim = env.sim
+    frame, tool = env.obj_body_id["frame"], env.obj_body_id["tool"]
+    frame_grip = sim.model.geom_name2id("frame_grip_frame")
+    tip = env.obj_site_id["frame_tip_site"]
+    hole = env.obj_site_id["tool_hole1_center"]
+    tool_grip = sim.model.body_name2id("tool_grip_main")
+    walls = [sim.model.geom_name2id(f"stand_wall{i}") for i in range(4)]
+    mount = np.mean([sim.data.geom_xpos[w] for w in walls], axis=0)  # centre of the square tube the rod goes in
+    base_top = sim.data.geom_xpos[sim.model.geom_name2id("stand_base")][2] + 0.005
+
+    # 1. The frame.
+    rod = sim.data.body_xmat[frame].reshape(3, 3)[:, 2].copy()  # the frame's long rod, tip at its -z end
+    closing = np.cross([0, 0, 1], rod)
+    rot = down(grip_yaw(arm, np.arctan2(closing[1], closing[0])))
+    grip = lambda: sim.data.geom_xpos[frame_grip].copy()  # noqa: E731
+    yield from arm.move(grip() + [0, 0, 0.10], rot, OPEN, steps=25)
+    yield from arm.move(grip() + [0, 0, -0.002], steps=15)
+    yield from arm.grasp()
+    yield from arm.move(arm.pos + [0, 0, 0.37], steps=30)  # stood up, the tip (19 cm below) clears the stand
+    up = stand_up_rotation(arm, sim.data.body_xmat[frame].reshape(3, 3)[:, 2].copy(), -np.pi / 2)
+    yield from arm.move(arm.pos, up, steps=50)
+    tip_pos = lambda: sim.data.site_xpos[tip].copy()  # noqa: E731
+    yield from centre_on(arm, tip_pos, mount, 0.002, 5, steps=12)
+    yield from arm.move(arm.pos + [0, 0, mount[2] + 0.075 + 0.015 - tip_pos()[2]], steps=12)  # tip 1.5 cm above
+    yield from centre_on(arm, tip_pos, mount, 0.001, 5, steps=8)
+    yield from arm.move(arm.pos + [0, 0, base_top + 0.005 - tip_pos()[2]], steps=25)  # down to the stand's floor
+    yield from arm.release()
+    yield from arm.move(arm.pos - 0.08 * arm.rot[:, 2], steps=12)  # straight back, out of the way of the frame
+
+    # 2. The tool.
+    hang = sim.data.site_xpos[env.obj_site_id["frame_hang_site"]].copy()
+    corner = sim.data.site_xpos[env.obj_site_id["frame_intersection_site"]].copy()
+    bar = hang - corner
+    bar[2] = 0
+    bar /= np.linalg.norm(bar)  # along the top bar, towards its free end
+    hook_tip = sim.data.geom_xpos[sim.model.geom_name2id("frame_hook_frame")].copy()
+    bar_geom = sim.model.geom_name2id("frame_horizontal_frame")
+    bar_top = sim.data.geom_xpos[bar_geom][2] + sim.model.geom_size[bar_geom][2]
+    hole_pos = lambda: sim.data.site_xpos[hole].copy()  # noqa: E731
+    tool_grip_pos = lambda: sim.data.xpos[tool_grip].copy()  # noqa: E731
+    handle = hole_pos() - tool_grip_pos()
+    rot = down(grip_yaw(arm, np.arctan2(handle[1], handle[0]) + np.pi / 2))  # close across the handle
+    yield from arm.move(arm.pos + [-0.05, 0, 0.15], down(arm.yaw0), steps=25)
+    yield from arm.move(np.r_[tool_grip_pos()[:2], 1.15], rot, steps=25)
+    yield from arm.move(tool_grip_pos() + [0, 0, 0.06], steps=15)
+    yield from arm.settle(max_steps=10)
+    yield from arm.move(tool_grip_pos() + [0, 0, -0.002], steps=12)
+    yield from arm.settle(max_steps=10)
+    yield from arm.grasp()
+    yield from arm.move(arm.pos + [0, 0, 0.30], steps=20)
+    # Flat, the handle pointing along the bar away from the frame, the hole over the hook's tip.
+    to_hole = hole_pos() - arm.eef()[0]
+    turn = rot_z(np.arctan2(-bar[1], -bar[0]) - np.arctan2(to_hole[1], to_hole[0]))
+    offset = turn @ to_hole
+    yield from arm.move(np.r_[hook_tip[:2] - offset[:2], 1.12], turn @ arm.rot, steps=30)
+    yield from centre_on(arm, hole_pos, hook_tip, 0.002, 4)
+    yield from arm.move(arm.pos + [0, 0, bar_top + 0.0045 - hole_pos()[2]], steps=18)  # resting on the bar's top
+    # The swing: the tool turns about the horizontal axis across the bar, the hole moving 1.5 cm along the bar
+    # towards the frame and 1.2 cm down.
+    across = np.cross(bar, [0, 0, -1.0])
+    across /= np.linalg.norm(across)
+    hole0, pos0, rot0 = hole_pos(), arm.pos.copy(), arm.rot.copy()
+    hole1 = hole0 - 0.015 * bar - [0, 0, 0.012]
+    n = max(1, round(45 * arm.speed))
+    for i in range(1, n + 1):
+        s = i / n
+        s = 3 * s ** 2 - 2 * s ** 3
+        swing = Rotation.from_rotvec(across * s * np.pi / 2).as_matrix()
+        arm.pos = hole0 + s * (hole1 - hole0) + swing @ (pos0 - hole0)
+        arm.rot = swing @ rot0
+        yield arm.action()
+    yield from arm.hold(5)
+    yield from arm.release()
+    yield from arm.move(arm.pos - 0.08 * arm.rot[:, 2], steps=10)
+    yield from arm.hold(10)
 
 
 def lowest_point(sim, body: int) -> float:
@@ -413,10 +554,7 @@ def lowest_point(sim, body: int) -> float:
 
 
 # Tasks accepted on the command line that have no scripted expert (yet), with the reason.
-NO_EXPERT = {
-    "tool_hang": "ToolHang needs the frame regrasped and stood upright with a tilted wrist, then inserted into a "
-                 "~1 cm mount hole, then the tool hung by its hole on the hook; no scripted expert was written",
-}
+NO_EXPERT: Dict[str, str] = {}
 
 
 @dataclass
@@ -426,17 +564,21 @@ class Task:
     max_steps: int  # episode cap (at 20 Hz): an episode not solved by then is a failed attempt
     robots: object = "Panda"
     extra_kwargs: Dict = field(default_factory=dict)
-    # How much of an mh operator's extra slowness (speed - 1, and the speed jitter) applies on this task; 1 for the
-    # short tasks. Transport's proficient plan already takes ~500 of the 700 steps an evaluation allows, so its
-    # operators differ in pace by a quarter as much, and in noise, pauses and regrasps as much as elsewhere.
+    # How much of an mh operator's extra slowness (speed - 1, the speed jitter) and hesitation (the chances of a
+    # pause and of a regrasp) applies on this task, and how much of its hand noise; 1 for the short tasks.
+    # Transport's proficient plan already takes ~460 of the 700 steps an evaluation allows, and its mid-air handover
+    # has millimetres to spare, so its operators differ in pace and hesitation by a quarter as much, in noise by half.
     mh_pace: float = 1.0
+    mh_noise: float = 1.0
 
 
 TASKS: Dict[str, Task] = {
     "lift": Task("Lift", expert_lift, 400),
     "can": Task("PickPlaceCan", expert_can, 600),
     "square": Task("NutAssemblySquare", expert_square, 700),
-    "transport": Task("TwoArmTransport", expert_transport, 700, robots=["Panda", "Panda"], mh_pace=0.25),
+    "tool_hang": Task("ToolHang", expert_tool_hang, 700),
+    "transport": Task("TwoArmTransport", expert_transport, 700, robots=["Panda", "Panda"], mh_pace=0.25,
+                      mh_noise=0.5),
 }
 
 
@@ -506,6 +648,8 @@ def rollout(env, task: Task, op: Operator, rng: np.random.Generator) -> Optional
     obs = env.reset()
     keys = obs_keys(env)
     speed = (1 + (op.speed - 1) * task.mh_pace) * (1 + rng.uniform(-1, 1) * op.speed_jitter * task.mh_pace)
+    op = replace(op, pause_prob=op.pause_prob * task.mh_pace, regrasp_prob=op.regrasp_prob * task.mh_pace,
+                 noise_pos=op.noise_pos * task.mh_noise, noise_rot=op.noise_rot * task.mh_noise)
     arms = [Arm(env, i, op, rng, speed) for i in range(len(env.robots))]
     plan = task.expert(env, arms)
     ep = dict(states=[], actions_abs=[], actions=[], rewards=[], dones=[], obs=[], next_obs=[])

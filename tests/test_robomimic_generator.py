@@ -157,3 +157,86 @@ def test_lowest_point_of_the_resting_hammer_is_the_bin_floor():
     sim.data.qpos[qpos + 2] += 0.05  # the free joint's z
     sim.forward()
     assert abs(g.lowest_point(sim, tr.payload_body_id) - (low + 0.05)) < 1e-6
+
+
+def lift_env(g, seed: int = 0):
+    task = g.TASKS["lift"]
+    env = g.make_env(task.env_name, g.env_kwargs_for(task), seed=seed)
+    env.reset()
+    return env
+
+
+def drive(env, plan) -> list:
+    """Step the env with every action of a one-arm plan; return the actions."""
+    actions = []
+    for a in plan:
+        env.step(a)
+        actions.append(a)
+    return actions
+
+
+def test_checked_grasp_keeps_a_real_grip_and_retries_a_miss():
+    """checked_grasp must accept a grip only when it holds: the physical reference is that the cube rises with the
+    hand afterwards. Aimed 6 cm beside the cube it must notice the miss, open and close again for each of its
+    tries, and leave the cube on the table."""
+    g = load_script("generate_robomimic_demos", SCRIPT)
+    env = lift_env(g)
+    cube_id = env.cube_body_id
+    arm = g.Arm(env, 0, g.PROFICIENT, np.random.default_rng(0), 1.0)
+    cube = lambda: env.sim.data.body_xpos[cube_id].copy() - [0, 0, 0.005]  # noqa: E731
+    rot = g.down(g.nearest_yaw(g.body_yaw(env, cube_id), np.pi / 2))
+    drive(env, arm.move(cube() + [0, 0, 0.08], rot, g.OPEN, steps=25))
+    z0 = env.sim.data.body_xpos[cube_id][2]  # resting on the table
+    grasp = drive(env, g.checked_grasp(env, arm, 0, env.cube, cube))
+    closings = sum(1 for a, b in zip(grasp, grasp[1:]) if a[-1] == g.OPEN and b[-1] == g.CLOSED)
+    assert closings == 1, closings
+    drive(env, arm.move(arm.pos + [0, 0, 0.10], steps=20))
+    drive(env, arm.hold(10))
+    assert env.sim.data.body_xpos[cube_id][2] - z0 > 0.08
+
+    env = lift_env(g)
+    arm = g.Arm(env, 0, g.PROFICIENT, np.random.default_rng(0), 1.0)
+    beside = lambda: env.sim.data.body_xpos[cube_id].copy() + [0.06, 0, 0.0]  # noqa: E731
+    drive(env, arm.move(beside() + [0, 0, 0.08], rot, g.OPEN, steps=25))
+    z0 = env.sim.data.body_xpos[cube_id][2]
+    grasp = drive(env, g.checked_grasp(env, arm, 0, env.cube, beside, tries=3))
+    closings = sum(1 for a, b in zip(grasp, grasp[1:]) if a[-1] == g.OPEN and b[-1] == g.CLOSED)
+    assert closings == 3, closings
+    assert grasp[-1][-1] == g.OPEN  # it let go after the last miss
+    assert abs(env.sim.data.body_xpos[cube_id][2] - z0) < 0.005
+
+
+def test_task_scaling_of_the_mh_operators():
+    """Task.mh_pace scales an mh operator's extra slowness and its chances of a pause or a regrasp, Task.mh_noise
+    its hand noise. With both at 0 the worst operator must act exactly like the proficient one (same env seed, same
+    operator rng); with both at 1 it must not."""
+    g = load_script("generate_robomimic_demos", SCRIPT)
+
+    def actions(op, pace: float, noise: float):
+        task = g.Task("Lift", g.expert_lift, 400, mh_pace=pace, mh_noise=noise)
+        env = g.make_env(task.env_name, g.env_kwargs_for(task), seed=3)
+        ep = g.rollout(env, task, op, np.random.default_rng(7))
+        assert ep is not None
+        return np.array(ep["actions_abs"])
+
+    proficient = actions(g.PROFICIENT, 1.0, 1.0)
+    scaled_away = actions(g.OPERATORS["worse"], 0.0, 0.0)
+    assert scaled_away.shape == proficient.shape
+    np.testing.assert_allclose(scaled_away, proficient, atol=1e-12)
+    full = actions(g.OPERATORS["worse"], 1.0, 1.0)
+    assert len(full) > len(proficient)
+
+
+@pytest.mark.parametrize("task_name", ["transport", "tool_hang"])
+def test_the_two_long_experts_solve_an_episode(task_name):
+    """The transport and tool_hang experts, run once from the env's first initial state (seed 0), must end in the
+    env's own success check within the 700 steps an evaluation episode allows; the recorded episode must be as long
+    as its actions and end with done = 1."""
+    g = load_script("generate_robomimic_demos", SCRIPT)
+    task = g.TASKS[task_name]
+    env = g.make_env(task.env_name, g.env_kwargs_for(task), seed=0)
+    ep = g.rollout(env, task, g.PROFICIENT, np.random.default_rng(1))
+    assert ep is not None, f"{task_name}: the expert failed from seed 0's first state"
+    assert env._check_success()
+    assert len(ep["actions"]) <= 700 and len(ep["states"]) == len(ep["actions"])
+    assert ep["dones"][-1] == 1 and sum(ep["dones"]) >= 1
