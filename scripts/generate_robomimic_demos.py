@@ -34,9 +34,9 @@ Expert status (measured on a shared 2-core machine; commands and times in docs/r
   * lift: 20/20 attempts succeeded (ph), 12/12 (mh).   * can: 10/10 (ph), 6/6 (mh).
   * square: 10/10 (ph), 6/6 (mh).
   * transport (two Pandas, lid off, trash to the trash bin, hammer handed over and lowered into the target bin),
-    capped at the 700 steps an evaluation episode gets: 20/21 (ph, seed 2), 24/26 (mh, seed 1).
+    capped at the 700 steps an evaluation episode gets: 16/16 (ph, seed 3), 24/25 (mh, seed 3).
   * tool_hang (frame stood up with a tilted wrist and pushed into the stand, tool swung onto the frame's hook),
-    capped at 700 steps: 20/21 (ph, seed 1).
+    capped at 700 steps: 20/21 (ph, seed 1), 30/33 (ph, seed 2).
 
 Reproducibility: `--seed` seeds the env's own rng (object placement and the robot's initial joint noise; passed to
 robosuite.make as `seed`), the global numpy rng and the operator noise, so the same command gives the same file.
@@ -412,15 +412,15 @@ def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     yield from in_parallel(arms, a0.move(a0.pos + [0, -0.12, 0], steps=12),
                            chain(a1.move([a1.pos[0], a1.pos[1], high], steps=25),
                                  a1.move([target[0] - offset[0], target[1] - offset[1], high], steps=35),
-                                 a1.settle(), a1.wait_still(pay)))
+                                 a1.settle(max_steps=15), a1.wait_still(pay)))
     # 4. robot1 re-centres the hammer over the bin from its measured position (closed loop, as for the square nut),
     # lowers it until its lowest point touches the bin floor, and lets go.
     for _ in range(3):
         error = target[:2] - sim.data.body_xpos[pay][:2]
-        if np.abs(error).max() < 0.01:
+        if np.abs(error).max() < 0.006:
             break
         yield from in_parallel(arms, None, chain(a1.move(a1.pos + [error[0], error[1], 0], steps=10, pause=False),
-                                                 a1.settle(), a1.wait_still(pay)))
+                                                 a1.settle(max_steps=15), a1.wait_still(pay)))
     base = tr.target_bin_base_geom_ids[0]
     floor = sim.data.geom_xpos[base][2] + sim.model.geom_size[base][2]
     drop = lowest_point(sim, pay) - (floor - 0.01)
