@@ -348,8 +348,8 @@ def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     first moves the trash cube from the target bin to the trash bin and finally lowers the hammer into the target
     bin. The two arms work in parallel wherever the task allows it: robot0 takes the lid off, picks the hammer and
     brings it to the handover point while robot1 clears the trash; robot1 starts carrying the hammer away as soon as
-    robot0's fingers are open and clear. The proficient plan takes about 430 of the 700 steps an evaluation episode
-    is allowed (docs/robomimic_data.md has the measured lengths)."""
+    robot0's fingers are open and clear. The proficient plan takes about 480 (449-541 measured) of the 700 steps an
+    evaluation episode is allowed (docs/robomimic_data.md has the measured lengths)."""
     a0, a1 = arms
     tr = env.transport
     sim = env.sim
@@ -566,7 +566,7 @@ class Task:
     extra_kwargs: Dict = field(default_factory=dict)
     # How much of an mh operator's extra slowness (speed - 1, the speed jitter) and hesitation (the chances of a
     # pause and of a regrasp) applies on this task, and how much of its hand noise; 1 for the short tasks.
-    # Transport's proficient plan already takes ~460 of the 700 steps an evaluation allows, and its mid-air handover
+    # Transport's proficient plan already takes ~480 of the 700 steps an evaluation allows, and its mid-air handover
     # has millimetres to spare, so its operators differ in pace and hesitation by a quarter as much, in noise by half.
     mh_pace: float = 1.0
     mh_noise: float = 1.0
