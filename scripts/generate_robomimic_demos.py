@@ -463,7 +463,7 @@ def expert_tool_hang(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     hole (1.96 cm across its flats): the hole cannot be slid straight on, it must go over the tip and swing."""
     arm = arms[0]
     sim = env.sim
-    frame, tool = env.obj_body_id["frame"], env.obj_body_id["tool"]
+    frame = env.obj_body_id["frame"]
     frame_grip = sim.model.geom_name2id("frame_grip_frame")
     tip = env.obj_site_id["frame_tip_site"]
     hole = env.obj_site_id["tool_hole1_center"]
