@@ -6,7 +6,9 @@ with the same env_id and exp_name are seeds of one method. LAST and MAX are reco
 not read from the summary the run wrote.
 
 Franka Kitchen runs (their evaluations carry p1..p7) get a second table, the paper's Table 2: LAST and MAX of
-p1..p4 (the score is (p1 + p2 + p3 + p4) / 4 and the success rate p4).
+p1..p4 (the score is (p1 + p2 + p3 + p4) / 4 and the success rate p4). A third table gives each run's speed where
+its evaluations record it: training steps/s (the final step over the training seconds, evaluations excluded), the
+median over evaluations of one chunk's inference time at batch 1, and the range of a whole evaluation's seconds.
 
     python benchmarks/results_table.py                                   # every run kept under docs/runs/
     python benchmarks/results_table.py runs/pusht__evidence_* --out /tmp/results.json
@@ -95,6 +97,24 @@ def p_markdown(groups: dict) -> str:
     return "\n".join(lines)
 
 
+def speed_markdown(runs: List[str]) -> str:
+    """Per run: training steps/s, median ms per chunk at batch 1, and the seconds of its evaluations."""
+    lines = ["| run | final step | training steps/s | ms per chunk, batch 1 (median) | seconds per evaluation |",
+             "|---|---|---|---|---|"]
+    for run in runs:
+        with open(os.path.join(run, "eval.json")) as f:
+            evaluations = sorted(json.load(f)["evaluations"], key=lambda e: e["step"])
+        last = evaluations[-1]
+        if not last.get("train_seconds") or "inference_ms_batch1" not in last:
+            continue
+        eval_seconds = [e["eval_seconds"] for e in evaluations if "eval_seconds" in e]
+        lines.append(f"| {os.path.basename(os.path.normpath(run))} | {last['step']} | "
+                     f"{last['step'] / last['train_seconds']:.1f} | "
+                     f"{statistics.median(e['inference_ms_batch1'] for e in evaluations):.0f} | "
+                     f"{min(eval_seconds):.0f}-{max(eval_seconds):.0f} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     runs = args.runs or sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "docs", "runs", "*")))
@@ -110,6 +130,8 @@ if __name__ == "__main__":
     print(markdown(groups))
     if p_markdown(groups):
         print("\n" + p_markdown(groups))
+    if speed_markdown(runs):
+        print("\n" + speed_markdown(runs))
     if args.out:
         with open(args.out, "w") as f:
             json.dump([{"env_id": k[0], "exp_name": k[1], **v} for k, v in sorted(groups.items())], f, indent=2)

@@ -97,6 +97,25 @@ def test_results_table_gives_kitchen_runs_the_p_table(tmp_path):
         in proc.stdout
 
 
+def test_results_table_gives_each_runs_speed(tmp_path):
+    """8,000 steps in 400 training seconds is 20.0 steps/s; the median of 90, 110 and 300 ms is 110; the evaluations
+    took 60 to 75 s. A run whose evaluations carry no timings gets no speed row."""
+    timed = tmp_path / "square-ph__robo_x__0__123"
+    timed.mkdir()
+    evaluations = [{"step": 2000 * (i + 1) + (2000 if i == 2 else 0), "score": 0.5, "success_rate": 0.5,
+                    "train_seconds": t, "eval_seconds": e, "inference_ms_batch1": ms}
+                   for i, (t, e, ms) in enumerate([(90.0, 75.0, 300.0), (180.0, 60.0, 90.0), (400.0, 70.0, 110.0)])]
+    (timed / "eval.json").write_text(json.dumps({"evaluations": evaluations}))
+    untimed = tmp_path / "square-ph__robo_y__0__124"
+    untimed.mkdir()
+    (untimed / "eval.json").write_text(json.dumps({"evaluations": [{"step": 10, "score": 1.0, "success_rate": 1.0}]}))
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "results_table.py"), str(timed), str(untimed)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "| square-ph__robo_x__0__123 | 8000 | 20.0 | 110 | 60-75 |" in proc.stdout
+    assert "| square-ph__robo_y__0__124 |" not in proc.stdout
+
+
 def test_plot_ablations_draws_the_mean_of_each_variants_best_evaluations(tmp_path):
     # two seeds of the full model and one of only-DiT; MAX is the best evaluation of each run, then the mean
     runs = {"pusht__evidence_dit1dlnet__0__1": [0.5, 0.9, 0.8], "pusht__evidence_dit1dlnet__1__2": [0.6, 0.7, 0.7],
