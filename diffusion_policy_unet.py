@@ -19,6 +19,7 @@ The robomimic twin is diffusion_policy_unet_robomimic.py.
 # ---------------------------------------------------------------------------------------------------------- imports
 import copy
 import datetime
+import hashlib
 import json
 import math
 import os
@@ -389,11 +390,28 @@ def load_pusht_zarr(path: str) -> dict:
     return arrays
 
 
+def dataset_identity(path: str) -> dict:
+    """Which data a run learned from, recorded in its checkpoint and eval.json so that a reported number can be
+    traced to one dataset: the absolute path and the SHA-256 of the bytes (for a folder, such as Push-T's zarr
+    store, of every file's relative path and bytes, in sorted order)."""
+    root = Path(path)
+    files = sorted(p for p in root.rglob("*") if p.is_file()) if root.is_dir() else [root]
+    digest = hashlib.sha256()
+    for file in files:
+        if root.is_dir():
+            digest.update(file.relative_to(root).as_posix().encode() + b"\0")
+        with open(file, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    return {"path": str(root.resolve()), "sha256": digest.hexdigest()}
+
+
 def load_dataset(args) -> dict:
     """The training data of the benchmark: per-frame observations and actions, and each episode's end index."""
-    data = load_pusht_zarr(locate_dataset(args))
+    path = locate_dataset(args)
+    data = load_pusht_zarr(path)
     return {"obs": state_to_obs(data["state"], args.obs_type), "action": data["action"].astype(np.float32),
-            "episode_ends": data["episode_ends"]}
+            "episode_ends": data["episode_ends"], "source": dataset_identity(path)}
 
 
 def select_episodes(episode_ends: np.ndarray, max_episodes: Optional[int], seed: int) -> np.ndarray:
@@ -867,8 +885,11 @@ if __name__ == "__main__":
                     and torch.equal(value["high"], normalizer[key].high.cpu())):
                 fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
                      f"the dataset and --max-train-episodes of the original run")
+        dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows)}
         if main:
             print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
+    else:  # what the checkpoint was trained on (None for a checkpoint saved before this was recorded)
+        dataset = ckpt.get("dataset")
 
     if ckpt is not None and args.resume is not None:
         run_name = ckpt["args"]["run_name"]  # a resumed run continues in its own folder
@@ -909,7 +930,7 @@ if __name__ == "__main__":
         eval_start = time.time()
         result = evaluate(ema, normalizer, diffusion, args, device, video_dir)
         result.update(step=ckpt["step"], checkpoint=args.checkpoint, eval_seconds=round(time.time() - eval_start, 1))
-        write_json(eval_path, {"evaluations": [result], "summary": summarize([result])})
+        write_json(eval_path, {"dataset": dataset, "evaluations": [result], "summary": summarize([result])})
         writer.add_scalar("eval/score", result["score"], ckpt["step"])
         writer.add_scalar("eval/success_rate", result["success_rate"], ckpt["step"])
         writer.close()
@@ -964,7 +985,7 @@ if __name__ == "__main__":
                 "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
                 "script": os.path.basename(__file__),
                 "args": {**asdict(args), "run_name": run_name}, "num_parameters": n_params,
-                "train_seconds": train_seconds}
+                "train_seconds": train_seconds, "dataset": dataset}
 
     saved_step = ckpt["step"] if ckpt is not None else None
 
@@ -984,7 +1005,7 @@ if __name__ == "__main__":
                           desc=f"eval @ {step}")
         result.update(step=step, train_seconds=round(train_seconds, 3), eval_seconds=round(time.time() - eval_start, 3))
         history.append(result)
-        write_json(eval_path, {"evaluations": history, "summary": summarize(history)})
+        write_json(eval_path, {"dataset": dataset, "evaluations": history, "summary": summarize(history)})
         writer.add_scalar("eval/score", result["score"], step)
         writer.add_scalar("eval/success_rate", result["success_rate"], step)
         writer.add_scalar("perf/inference_ms_per_chunk_batch1", result["inference_ms_batch1"], step)
@@ -1066,7 +1087,7 @@ if __name__ == "__main__":
     if not main:
         raise SystemExit(0)
     summary = summarize(history)
-    write_json(eval_path, {"evaluations": history, "summary": summary})
+    write_json(eval_path, {"dataset": dataset, "evaluations": history, "summary": summary})
     writer.close()
     print(f"summary: LAST score={summary['last_score']:.3f} success_rate={summary['last_success_rate']:.3f} | "
           f"MAX score={summary['max_score']:.3f} success_rate={summary['max_success_rate']:.3f} "

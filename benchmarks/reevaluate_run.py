@@ -64,11 +64,12 @@ if __name__ == "__main__":
             raise SystemExit(proc.returncode)
         [result_dir] = glob.glob(os.path.join(work, "runs", "*"))
         with open(os.path.join(result_dir, "eval.json")) as f:
-            result = json.load(f)["evaluations"][0]
+            report = json.load(f)
+        result = report["evaluations"][0]
         evaluations.append(result)
         os.rename(result_dir, os.path.join(out_dir, f"eval_{result['step']}"))
         print(f"step {result['step']}: score {result['score']:.3f} success {result['success_rate']:.3f}", flush=True)
     with open(os.path.join(out_dir, "eval.json"), "w") as f:
-        json.dump({"evaluations": evaluations, "source_run": os.path.basename(os.path.normpath(args.run)),
+        json.dump({"dataset": report.get("dataset"), "evaluations": evaluations, "source_run": os.path.basename(os.path.normpath(args.run)),
                    "eval_only_flags": args.flags}, f, indent=2)
     print(f"-> {out_dir}/eval.json")

@@ -3,7 +3,8 @@ evaluations (score and success rate separately), then mean ± standard deviation
 
 A run is a folder runs/<env_id>__<exp_name>__<seed>__<time>/ (or a copy under docs/runs/) holding eval.json; runs
 with the same env_id and exp_name are seeds of one method. LAST and MAX are recomputed here from the evaluations,
-not read from the summary the run wrote.
+not read from the summary the run wrote. Each group lists the SHA-256 of the data its seeds learned from (eval.json's
+`dataset`, recorded since 2026-12-15), and a warning says when the seeds of one method learned from different data.
 
 Franka Kitchen runs (their evaluations carry p1..p7) get a second table, the paper's Table 2: LAST and MAX of
 p1..p4 (the score is (p1 + p2 + p3 + p4) / 4 and the success rate p4). A third table gives each run's speed where
@@ -57,8 +58,12 @@ def aggregate(runs: List[str], window: int = 10) -> dict:
             raise ValueError(f"{run} is not named <env_id>__<exp_name>__<seed>__<time>")
         env_id, exp_name, seed = parts[0], parts[1], int(parts[2])
         with open(os.path.join(run, "eval.json")) as f:
-            evaluations = json.load(f)["evaluations"]
-        group = groups.setdefault((env_id, exp_name), {"seeds": [], "runs": [], "protocols": set(), "per_run": []})
+            report = json.load(f)
+        evaluations = report["evaluations"]
+        group = groups.setdefault((env_id, exp_name), {"seeds": [], "runs": [], "protocols": set(), "per_run": [],
+                                                       "datasets": set()})
+        if report.get("dataset"):
+            group["datasets"].add(report["dataset"]["sha256"])
         group["seeds"].append(seed)
         group["runs"].append(name)
         group["protocols"].update(e.get("eval_states", "gym" if env_id == "pusht" else "-") for e in evaluations)
@@ -68,6 +73,7 @@ def aggregate(runs: List[str], window: int = 10) -> dict:
             if metric.startswith(("last_", "max_")) and metric != "last_step":
                 group[metric] = mean_std([r[metric] for r in group["per_run"]])
         group["protocols"] = sorted(group["protocols"])
+        group["datasets"] = sorted(group["datasets"])
     return groups
 
 
@@ -127,6 +133,10 @@ if __name__ == "__main__":
     except (ValueError, KeyError, json.JSONDecodeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2)
+    for (env_id, exp_name), g in sorted(groups.items()):
+        if len(g["datasets"]) > 1:
+            print(f"warning: the seeds of {env_id} {exp_name} learned from {len(g['datasets'])} different datasets "
+                  f"(SHA-256 {', '.join(s[:12] for s in g['datasets'])}); their mean mixes them", file=sys.stderr)
     print(markdown(groups))
     if p_markdown(groups):
         print("\n" + p_markdown(groups))

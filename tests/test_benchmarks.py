@@ -76,6 +76,28 @@ def test_results_table_takes_last_and_the_best_of_the_last_10_then_mean_and_std_
                                 }.items():
         assert row[metric][0] == pytest.approx(mean) and row[metric][1] == pytest.approx(std), metric
     assert "| pusht | evidence_x | 0, 1 | dp | 12 | 0.700 ± 0.141 |" in proc.stdout
+    assert row["datasets"] == [] and "warning" not in proc.stderr  # these eval.json predate the dataset record
+
+
+def test_results_table_lists_the_datasets_and_warns_when_seeds_learned_from_different_ones(tmp_path):
+    folders = []
+    for seed, sha in ((0, "a" * 64), (1, "a" * 64), (2, "b" * 64)):
+        folder = tmp_path / f"square-ph__robo_x__{seed}__123"
+        folder.mkdir()
+        (folder / "eval.json").write_text(json.dumps({
+            "dataset": {"path": "/data/low_dim_v15.hdf5", "sha256": sha, "episodes": 200, "frames": 40240,
+                        "windows": 40240}, "evaluations": [{"step": 10, "score": 0.5, "success_rate": 0.5}]}))
+        folders.append(str(folder))
+    out = tmp_path / "table.json"
+    command = [sys.executable, str(REPO / "benchmarks" / "results_table.py"), "--out", str(out)]
+    proc = subprocess.run(command + folders[:2], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(out.read_text())[0]["datasets"] == ["a" * 64] and "warning" not in proc.stderr
+    proc = subprocess.run(command + folders, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(out.read_text())[0]["datasets"] == ["a" * 64, "b" * 64]
+    assert "warning: the seeds of square-ph robo_x learned from 2 different datasets (SHA-256 aaaaaaaaaaaa, " \
+        "bbbbbbbbbbbb)" in proc.stderr
 
 
 def test_results_table_gives_kitchen_runs_the_p_table(tmp_path):

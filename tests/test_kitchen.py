@@ -2,6 +2,7 @@
 it), the action conversions against MuJoCo's own servo targets, the evaluation workers driven by the expert's joint
 targets, p_i from known task lists, the loader's checks, and tiny train/save/resume/eval-only runs of each kitchen
 script."""
+import hashlib
 import json
 import os
 import shutil
@@ -309,6 +310,12 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, 
         fitted = kit.Normalizer.fit(torch.as_tensor(data[key][np.unique(windows)]))
         assert torch.equal(final["normalizer"][key]["low"], fitted.low)
         assert torch.equal(final["normalizer"][key]["high"], fitted.high)
+    # the run names the file it learned from, in eval.json and the checkpoint: absolute path, the SHA-256 of its
+    # bytes (hashlib here), and the episodes, frames and windows used
+    hdf5 = dataset / "data" / "main_data.hdf5"
+    assert report["dataset"] == final["dataset"] == {
+        "path": str(hdf5.resolve()), "sha256": hashlib.sha256(hdf5.read_bytes()).hexdigest(),
+        "episodes": 2, "frames": len(np.unique(windows)), "windows": len(windows)}
     # "interrupt" at step 2: resume from that checkpoint and finish the run
     middle = tmp_path / "interrupted_at_2.pt"
     shutil.copyfile(run_dir / "checkpoint_2.pt", middle)
@@ -330,7 +337,9 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, 
                 "--capture-video", "--video-episodes", "1"], cwd=elsewhere, tiny=False, script=script)
     assert proc.returncode == 0, proc.stderr
     eval_dir = only_run_dir(elsewhere)
-    evaluated = json.loads((eval_dir / "eval.json").read_text())["evaluations"][0]
+    evaluated_report = json.loads((eval_dir / "eval.json").read_text())
+    assert evaluated_report["dataset"] == report["dataset"]  # the checkpoint's training data, though none is in reach
+    evaluated = evaluated_report["evaluations"][0]
     assert evaluated["step"] == 4 and evaluated["errors"] == {}
     # eval-only reproduces the run's own last evaluation, down to the final observations, which tell the step-2
     # and step-4 policies apart

@@ -1,4 +1,7 @@
 """Unit tests of dit1dlnet_pusht.py: data windows, normalizer, network, DDPM, keypoints and simulator replay."""
+import hashlib
+import shutil
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -37,6 +40,30 @@ def test_select_episodes(pusht):
     subset = pusht.select_episodes(ends, 90, 0)
     assert len(subset) == 90 and len(set(subset.tolist())) == 90
     np.testing.assert_array_equal(subset, pusht.select_episodes(ends, 90, 0))  # seeded
+
+
+def test_dataset_identity_names_the_bytes_not_the_place(pusht, tmp_path):
+    """A file's identity is the SHA-256 of its bytes (hashlib); a folder's (a zarr store) follows every file's
+    bytes and name, and not where the folder lies."""
+    (tmp_path / "a.bin").write_bytes(b"push-t" * 1000)
+    single = pusht.dataset_identity(str(tmp_path / "a.bin"))
+    assert single == {"path": str((tmp_path / "a.bin").resolve()),
+                      "sha256": hashlib.sha256(b"push-t" * 1000).hexdigest()}
+    store = tmp_path / "store.zarr"
+    (store / "data" / "action").mkdir(parents=True)
+    (store / "data" / "action" / "0.0").write_bytes(bytes(range(256)))
+    (store / ".zgroup").write_text('{"zarr_format": 2}')
+    original = pusht.dataset_identity(str(store))
+    assert original["path"] == str(store.resolve())
+    copy = tmp_path / "elsewhere" / "copy.zarr"
+    shutil.copytree(store, copy)
+    assert pusht.dataset_identity(str(copy))["sha256"] == original["sha256"]
+    (copy / "data" / "action" / "0.0").write_bytes(bytes(range(255)) + b"\x00")  # one byte changed
+    assert pusht.dataset_identity(str(copy))["sha256"] != original["sha256"]
+    shutil.rmtree(copy)
+    shutil.copytree(store, copy)
+    (copy / "data" / "action" / "0.0").rename(copy / "data" / "action" / "1.0")  # same bytes, another chunk
+    assert pusht.dataset_identity(str(copy))["sha256"] != original["sha256"]
 
 
 def test_normalizer_round_trip(pusht):

@@ -1,6 +1,7 @@
 """dit1dlnet_robomimic.py: rotation and action conversions, the dataset loader and its checks, observations and a
 replay in robosuite against two generated Lift demos, and subprocess runs with tiny flags (train, save, resume,
 eval-only, bad input)."""
+import hashlib
 import json
 import os
 import shutil
@@ -459,6 +460,11 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, l
         x = torch.as_tensor(data[key])
         assert torch.equal(rebuilt.normalize(x), fitted.normalize(x))
         torch.testing.assert_close(rebuilt.unnormalize(rebuilt.normalize(x)), x, atol=1e-5, rtol=1e-5)
+    # the run names the file it learned from, in eval.json and the checkpoint: absolute path, the SHA-256 of its
+    # bytes (hashlib here), and the episodes, frames and windows used
+    assert report["dataset"] == final["dataset"] == {
+        "path": str(Path(lift_hdf5).resolve()), "sha256": hashlib.sha256(Path(lift_hdf5).read_bytes()).hexdigest(),
+        "episodes": 2, "frames": len(np.unique(windows)), "windows": len(windows)}
     # "interrupt" at step 2: resume from that checkpoint and finish the run
     middle = tmp_path / "interrupted_at_2.pt"
     shutil.copyfile(run_dir / "checkpoint_2.pt", middle)
@@ -485,6 +491,7 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, l
     assert eval_dir.name.startswith(f"lift-ph__{script}__")
     evaluated = json.loads((eval_dir / "eval.json").read_text())
     assert evaluated["evaluations"][0]["step"] == 4 and evaluated["evaluations"][0]["errors"] == {}
+    assert evaluated["dataset"] == report["dataset"]  # the checkpoint's training data, though none is in reach
     # eval-only reproduces the run's own last evaluation episode for episode, down to the final states, which
     # tell two policies apart where 10-step episodes all fail: the step-2 and step-4 policies end elsewhere
     final = [e["final_obs"] for e in report["evaluations"]]

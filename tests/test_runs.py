@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import zarr
 
 from conftest import REPO, SCRIPTS, assert_clean_error, assert_same_weights, load_script, only_run_dir, run_script
 
@@ -85,6 +86,13 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(script, pusht_zarr,
     assert_same_weights(final, resumed)
     report = json.loads((run_dir / "eval.json").read_text())
     assert [e["step"] for e in report["evaluations"]] == [3, 6]
+    # the run names the data it learned from, in eval.json and the checkpoint: the zarr store's absolute path, a
+    # SHA-256 over its files, and the episodes and frames used (all of them: read here with zarr itself)
+    dataset = report["dataset"]
+    assert dataset == resumed["dataset"] == final["dataset"]
+    assert dataset["path"] == str(Path(pusht_zarr).resolve()) and len(dataset["sha256"]) == 64
+    ends = zarr.open(str(pusht_zarr), mode="r")["meta/episode_ends"][:]
+    assert (dataset["episodes"], dataset["frames"]) == (len(ends), int(ends[-1])) and dataset["windows"] > 0
     # the normalizer statistics travel with the checkpoint: evaluate with no dataset anywhere in reach
     elsewhere = tmp_path / "no_data"
     elsewhere.mkdir()
@@ -97,6 +105,7 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(script, pusht_zarr,
     evaluated = json.loads((only_run_dir(elsewhere) / "eval.json").read_text())
     assert evaluated["evaluations"][0]["step"] == 6
     assert evaluated["evaluations"][0]["scores"] == report["evaluations"][-1]["scores"]
+    assert evaluated["dataset"] == dataset  # the checkpoint's training data, though none is in reach here
 
 
 @each_script
