@@ -64,6 +64,10 @@ def test_dataset_identity_names_the_bytes_not_the_place(pusht, tmp_path):
     shutil.copytree(store, copy)
     (copy / "data" / "action" / "0.0").rename(copy / "data" / "action" / "1.0")  # same bytes, another chunk
     assert pusht.dataset_identity(str(copy))["sha256"] != original["sha256"]
+    shutil.rmtree(copy)
+    shutil.copytree(store, copy)
+    (copy / ".zgroup").write_text('{"zarr_format": 3}')  # zarr's hidden metadata files count too
+    assert pusht.dataset_identity(str(copy))["sha256"] != original["sha256"]
 
 
 def test_normalizer_round_trip(pusht):
