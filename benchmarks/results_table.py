@@ -136,7 +136,8 @@ if __name__ == "__main__":
     for (env_id, exp_name), g in sorted(groups.items()):
         if len(g["datasets"]) > 1:
             print(f"warning: the seeds of {env_id} {exp_name} learned from {len(g['datasets'])} different datasets "
-                  f"(SHA-256 {', '.join(s[:12] for s in g['datasets'])}); their mean mixes them", file=sys.stderr)
+                  f"(SHA-256 {', '.join(s[:12] for s in g['datasets'])}); their mean mixes them, unless the files are "
+                  f"regenerations of the same demos (a generated HDF5 stores its creation time)", file=sys.stderr)
     print(markdown(groups))
     if p_markdown(groups):
         print("\n" + p_markdown(groups))
