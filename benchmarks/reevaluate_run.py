@@ -71,5 +71,6 @@ if __name__ == "__main__":
         print(f"step {result['step']}: score {result['score']:.3f} success {result['success_rate']:.3f}", flush=True)
     with open(os.path.join(out_dir, "eval.json"), "w") as f:
         json.dump({"dataset": report.get("dataset"), "evaluations": evaluations,
-                   "source_run": os.path.basename(os.path.normpath(args.run)), "eval_only_flags": args.flags}, f, indent=2)
+                   "source_run": os.path.basename(os.path.normpath(args.run)), "eval_only_flags": args.flags}, f,
+                  indent=2)
     print(f"-> {out_dir}/eval.json")
