@@ -718,6 +718,16 @@ def dataset_identity(path: str) -> dict:
     return {"path": str(root.resolve()), "sha256": digest.hexdigest()}
 
 
+def content_digest(arrays) -> str:
+    """SHA-256 of the arrays a run learned from: each one's dtype, shape and bytes, in order. Unlike the file's hash
+    it follows the demos, not the file: two writes of the same demos hash the same (an HDF5 file stores its creation
+    times), while another selection of episodes or observation keys hashes differently."""
+    digest = hashlib.sha256()
+    for a in map(np.ascontiguousarray, arrays):
+        digest.update(f"{a.dtype.str} {a.shape}\0".encode() + a.tobytes())
+    return digest.hexdigest()
+
+
 def load_dataset(args) -> dict:
     """The training data of the benchmark: per-frame observations and actions, each episode's end index, and the
     env_args the evaluation env is built from."""
@@ -1273,7 +1283,8 @@ if __name__ == "__main__":
                     and torch.equal(value["high"], normalizer[key].high.cpu())):
                 fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
                      f"the dataset and --max-train-episodes of the original run")
-        dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows)}
+        dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows),
+                   "content_sha256": content_digest([data["obs"], data["action"], data["episode_ends"], episodes])}
         if main:
             print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
     else:  # what the checkpoint was trained on (None for a checkpoint saved before this was recorded)

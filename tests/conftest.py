@@ -74,6 +74,18 @@ def assert_clean_error(proc: subprocess.CompletedProcess, *fragments: str):
     return errors[0]
 
 
+def content_sha256(arrays) -> str:
+    """The documented content hash of a run's data, written out here with hashlib: for each array in order, its
+    numpy dtype string, a space, its shape tuple, a NUL byte, then its C-order bytes."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for a in arrays:
+        a = np.asarray(a)
+        digest.update(f"{a.dtype.str} {tuple(a.shape)}".encode() + b"\0" + a.tobytes(order="C"))
+    return digest.hexdigest()
+
+
 def assert_same_weights(expected: dict, actual: dict):
     """Two checkpoints hold bit-identical model and EMA weights (what an uninterrupted and a resumed run must share)."""
     import torch

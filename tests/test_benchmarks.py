@@ -2,6 +2,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -98,6 +99,18 @@ def test_results_table_lists_the_datasets_and_warns_when_seeds_learned_from_diff
     assert json.loads(out.read_text())[0]["datasets"] == ["a" * 64, "b" * 64]
     assert "warning: the seeds of square-ph robo_x learned from 2 different datasets (SHA-256 aaaaaaaaaaaa, " \
         "bbbbbbbbbbbb)" in proc.stderr
+    # the content hash, where recorded, decides: two regenerations of the same demos (different file hashes, same
+    # content) are one dataset, the same file bytes with other episodes selected are two
+    for folder, (sha, content) in zip(folders, (("a" * 64, "c" * 64), ("b" * 64, "c" * 64), ("a" * 64, "d" * 64))):
+        report = json.loads((Path(folder) / "eval.json").read_text())
+        report["dataset"].update(sha256=sha, content_sha256=content)
+        (Path(folder) / "eval.json").write_text(json.dumps(report))
+    proc = subprocess.run(command + folders[:2], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(out.read_text())[0]["datasets"] == ["c" * 64] and "warning" not in proc.stderr
+    proc = subprocess.run(command + folders, capture_output=True, text=True, timeout=120)
+    assert json.loads(out.read_text())[0]["datasets"] == ["c" * 64, "d" * 64]
+    assert "learned from 2 different datasets (SHA-256 cccccccccccc, dddddddddddd)" in proc.stderr
 
 
 def test_results_table_gives_kitchen_runs_the_p_table(tmp_path):

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, make_importable,
-                      only_run_dir, run_script)
+from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, content_sha256, load_script,
+                      make_importable, only_run_dir, run_script)
 
 SCRIPT = "dit1dlnet_kitchen"
 KITCHEN_SCRIPTS = (SCRIPT, "diffusion_policy_unet_kitchen", "diffusion_bc_kitchen")
@@ -315,7 +315,8 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, 
     hdf5 = dataset / "data" / "main_data.hdf5"
     assert report["dataset"] == final["dataset"] == {
         "path": str(hdf5.resolve()), "sha256": hashlib.sha256(hdf5.read_bytes()).hexdigest(),
-        "episodes": 2, "frames": len(np.unique(windows)), "windows": len(windows)}
+        "episodes": 2, "frames": len(np.unique(windows)), "windows": len(windows),
+        "content_sha256": content_sha256([data["obs"], data["action"], data["episode_ends"], np.arange(2)])}
     # "interrupt" at step 2: resume from that checkpoint and finish the run
     middle = tmp_path / "interrupted_at_2.pt"
     shutil.copyfile(run_dir / "checkpoint_2.pt", middle)

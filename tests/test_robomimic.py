@@ -14,8 +14,8 @@ import pytest
 import robosuite
 import torch
 
-from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, make_importable,
-                      only_run_dir, run_script)
+from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, content_sha256, load_script,
+                      make_importable, only_run_dir, run_script)
 
 SCRIPT = "dit1dlnet_robomimic"
 # Every script of the robomimic family: DiT1dLnet and the two baselines.
@@ -279,6 +279,31 @@ def test_file_with_only_delta_actions_is_converted(rm, lift_hdf5, tmp_path):
         env.close()
 
 
+def test_content_hash_follows_the_demos_not_the_file(rm, lift_hdf5, tmp_path):
+    """A rewrite of the same demos (another generation time, a dataset deleted and written again) changes the file's
+    hash but not the content hash of what a run loads; one changed action, or another episode subset, changes it."""
+    def identity(path, episodes=(0, 1)):
+        data = rm.load_robomimic_hdf5(str(path), "lift-ph", LIFT_KEYS)
+        content = rm.content_digest([data["obs"], data["action"], data["episode_ends"], np.array(episodes)])
+        assert content == content_sha256([data["obs"], data["action"], data["episode_ends"], np.array(episodes)])
+        return rm.dataset_identity(str(path))["sha256"], content
+
+    original = identity(lift_hdf5)
+    rewritten = tmp_path / "rewritten.hdf5"
+    shutil.copyfile(lift_hdf5, rewritten)
+    with h5py.File(rewritten, "a") as f:
+        f["data"].attrs["generation_seconds"] = 12345.0
+        actions = f["data/demo_0/actions_abs"][:]
+        del f["data/demo_0/actions_abs"]
+        f.create_dataset("data/demo_0/actions_abs", data=actions)
+    again = identity(rewritten)
+    assert again[0] != original[0] and again[1] == original[1]
+    assert identity(lift_hdf5, episodes=(1,))[1] != original[1]
+    with h5py.File(rewritten, "a") as f:
+        f["data/demo_0/actions_abs"][3, 0] += 1e-3
+    assert identity(rewritten)[1] != original[1]
+
+
 def test_missing_key_is_one_clean_error_line(lift_hdf5, tmp_path):
     path = damaged_copy(lift_hdf5, tmp_path / "damaged.hdf5", lambda f: f["data/demo_1/obs"].__delitem__("object"))
     proc = run(["--dataset-path", path], cwd=tmp_path)
@@ -461,10 +486,11 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, l
         assert torch.equal(rebuilt.normalize(x), fitted.normalize(x))
         torch.testing.assert_close(rebuilt.unnormalize(rebuilt.normalize(x)), x, atol=1e-5, rtol=1e-5)
     # the run names the file it learned from, in eval.json and the checkpoint: absolute path, the SHA-256 of its
-    # bytes (hashlib here), and the episodes, frames and windows used
+    # bytes (hashlib here), the episodes, frames and windows used, and the hash of the arrays it learned from
     assert report["dataset"] == final["dataset"] == {
         "path": str(Path(lift_hdf5).resolve()), "sha256": hashlib.sha256(Path(lift_hdf5).read_bytes()).hexdigest(),
-        "episodes": 2, "frames": len(np.unique(windows)), "windows": len(windows)}
+        "episodes": 2, "frames": len(np.unique(windows)), "windows": len(windows),
+        "content_sha256": content_sha256([data["obs"], data["action"], data["episode_ends"], np.arange(2)])}
     # "interrupt" at step 2: resume from that checkpoint and finish the run
     middle = tmp_path / "interrupted_at_2.pt"
     shutil.copyfile(run_dir / "checkpoint_2.pt", middle)

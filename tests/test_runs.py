@@ -6,11 +6,13 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import zarr
 
-from conftest import REPO, SCRIPTS, assert_clean_error, assert_same_weights, load_script, only_run_dir, run_script
+from conftest import (REPO, SCRIPTS, assert_clean_error, assert_same_weights, content_sha256, load_script,
+                      only_run_dir, run_script)
 
 each_script = pytest.mark.parametrize("script", SCRIPTS)
 NETWORK_NAME = {"dit1dlnet_pusht": "DiT1dLnet", "diffusion_policy_unet": "ConditionalUnet1D",
@@ -91,8 +93,14 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(script, pusht_zarr,
     dataset = report["dataset"]
     assert dataset == resumed["dataset"] == final["dataset"]
     assert dataset["path"] == str(Path(pusht_zarr).resolve()) and len(dataset["sha256"]) == 64
-    ends = zarr.open(str(pusht_zarr), mode="r")["meta/episode_ends"][:]
+    store = zarr.open(str(pusht_zarr), mode="r")
+    ends = store["meta/episode_ends"][:]
     assert (dataset["episodes"], dataset["frames"]) == (len(ends), int(ends[-1])) and dataset["windows"] > 0
+    # and the hash of what it learned from: keypoint observations (state_to_obs is pinned against the dataset's own
+    # keypoints in test_pusht_units), actions, episode ends and the episodes used (all)
+    obs = load_script("dit1dlnet_pusht").state_to_obs(store["data/state"][:], "keypoints")
+    assert dataset["content_sha256"] == content_sha256(
+        [obs, store["data/action"][:].astype(np.float32), ends.astype(np.int64), np.arange(len(ends))])
     # the normalizer statistics travel with the checkpoint: evaluate with no dataset anywhere in reach
     elsewhere = tmp_path / "no_data"
     elsewhere.mkdir()
