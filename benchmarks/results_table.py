@@ -4,9 +4,9 @@ evaluations (score and success rate separately), then mean ± standard deviation
 A run is a folder runs/<env_id>__<exp_name>__<seed>__<time>/ (or a copy under docs/runs/) holding eval.json; runs
 with the same env_id and exp_name are seeds of one method. LAST and MAX are recomputed here from the evaluations,
 not read from the summary the run wrote. Each group lists the SHA-256 of the data its seeds learned from (eval.json's
-`dataset`, recorded since 2026-12-15: `content_sha256`, the hash of the loaded arrays, where the run recorded it
-(since 2026-12-17), else the file's `sha256`), and a warning says when the seeds of one method learned from different
-data. The content hash follows the demos: two regenerations of one dataset hash the same, though their files do not.
+`dataset`, recorded since 2026-12-15: `content_sha256`, the hash of the loaded arrays, where every seed recorded it
+(runs since 2026-12-17), else the file's `sha256`), and a warning says when the seeds of one method learned from
+different data. The content hash follows the demos: two regenerations of one dataset hash the same, though their files do not.
 
 Franka Kitchen runs (their evaluations carry p1..p7) get a second table, the paper's Table 2: LAST and MAX of
 p1..p4 (the score is (p1 + p2 + p3 + p4) / 4 and the success rate p4). A third table gives each run's speed where
@@ -63,9 +63,9 @@ def aggregate(runs: List[str], window: int = 10) -> dict:
             report = json.load(f)
         evaluations = report["evaluations"]
         group = groups.setdefault((env_id, exp_name), {"seeds": [], "runs": [], "protocols": set(), "per_run": [],
-                                                       "datasets": set()})
+                                                       "datasets": []})
         if report.get("dataset"):
-            group["datasets"].add(report["dataset"].get("content_sha256") or report["dataset"]["sha256"])
+            group["datasets"].append(report["dataset"])
         group["seeds"].append(seed)
         group["runs"].append(name)
         group["protocols"].update(e.get("eval_states", "gym" if env_id == "pusht" else "-") for e in evaluations)
@@ -75,7 +75,9 @@ def aggregate(runs: List[str], window: int = 10) -> dict:
             if metric.startswith(("last_", "max_")) and metric != "last_step":
                 group[metric] = mean_std([r[metric] for r in group["per_run"]])
         group["protocols"] = sorted(group["protocols"])
-        group["datasets"] = sorted(group["datasets"])
+        # one kind of hash per group: the content hash where every seed recorded it, else the file's
+        kind = "content_sha256" if all("content_sha256" in d for d in group["datasets"]) else "sha256"
+        group["datasets"] = sorted({d[kind] for d in group["datasets"]})
     return groups
 
 
@@ -138,9 +140,9 @@ if __name__ == "__main__":
     for (env_id, exp_name), g in sorted(groups.items()):
         if len(g["datasets"]) > 1:
             print(f"warning: the seeds of {env_id} {exp_name} learned from {len(g['datasets'])} different datasets "
-                  f"(SHA-256 {', '.join(s[:12] for s in g['datasets'])}); their mean mixes them (a run recorded "
-                  f"before 2026-12-17 has only its file's hash, which differs between regenerations of the same "
-                  f"demos)", file=sys.stderr)
+                  f"(SHA-256 {', '.join(s[:12] for s in g['datasets'])}); their mean mixes them (where a seed "
+                  f"predates 2026-12-17 the files' hashes are compared, and those differ between regenerations of the "
+                  f"same demos)", file=sys.stderr)
     print(markdown(groups))
     if p_markdown(groups):
         print("\n" + p_markdown(groups))

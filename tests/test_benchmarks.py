@@ -111,6 +111,13 @@ def test_results_table_lists_the_datasets_and_warns_when_seeds_learned_from_diff
     proc = subprocess.run(command + folders, capture_output=True, text=True, timeout=120)
     assert json.loads(out.read_text())[0]["datasets"] == ["c" * 64, "d" * 64]
     assert "learned from 2 different datasets (SHA-256 cccccccccccc, dddddddddddd)" in proc.stderr
+    # a group where one seed predates the content hash compares the files' hashes, not one kind against the other
+    report = json.loads((Path(folders[2]) / "eval.json").read_text())
+    del report["dataset"]["content_sha256"]
+    report["dataset"]["sha256"] = "a" * 64
+    (Path(folders[2]) / "eval.json").write_text(json.dumps(report))
+    proc = subprocess.run(command + [folders[0], folders[2]], capture_output=True, text=True, timeout=120)
+    assert json.loads(out.read_text())[0]["datasets"] == ["a" * 64] and "warning" not in proc.stderr
 
 
 def test_results_table_gives_kitchen_runs_the_p_table(tmp_path):
