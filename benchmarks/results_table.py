@@ -6,7 +6,8 @@ with the same env_id and exp_name are seeds of one method. LAST and MAX are reco
 not read from the summary the run wrote. Each group lists the SHA-256 of the data its seeds learned from (eval.json's
 `dataset`, recorded since 2026-12-15: `content_sha256`, the hash of the loaded arrays, where every seed recorded it
 (runs since 2026-12-17), else the file's `sha256`), and a warning says when the seeds of one method learned from
-different data. The content hash follows the demos: two regenerations of one dataset hash the same, though their files do not.
+different data. The content hash follows the demos: two regenerations of one dataset hash the same, though their
+files do not.
 
 Franka Kitchen runs (their evaluations carry p1..p7) get a second table, the paper's Table 2: LAST and MAX of
 p1..p4 (the score is (p1 + p2 + p3 + p4) / 4 and the success rate p4). A third table gives each run's speed where
