@@ -162,6 +162,8 @@ class UserError(Exception):
 def fail(message: str):
     if os.environ.get("RANK", "0") == "0":  # under torchrun every rank fails alike; rank 0 says why
         print(f"error: {message}", file=sys.stderr)
+    else:  # torchrun stops every rank once one exits: the others wait, so rank 0 gets to print before it is stopped
+        time.sleep(10)
     raise SystemExit(2)
 
 
