@@ -56,6 +56,15 @@ def make_importable(monkeypatch, name: str, module):
     return module
 
 
+def assert_same_pusht_scores(a: list, b: list):
+    """Two Push-T runs of the same policy from the same states scored the same episodes: equal to 1e-12, not bit for
+    bit. gym-pusht's coverage builds the T from `block.shapes`, a Python set of pymunk shapes whose iteration order
+    follows their memory addresses, and the intersection area sums the two bars in that order; so the same pose can
+    score one ulp apart in two processes (after `reset_to_state` [100, 100, 260.66357758, 272.9496561, 0.27410391]:
+    0.36657341989136355 or 0.3665734198913636). A change in the actions moves a score far more than 1e-12."""
+    assert len(a) == len(b) and a == pytest.approx(b, rel=0, abs=1e-12), (a, b)
+
+
 def only_run_dir(cwd) -> Path:
     """The one run folder that a command made under cwd/runs."""
     runs = sorted(Path(cwd, "runs").iterdir())

@@ -11,8 +11,8 @@ import pytest
 import torch
 import zarr
 
-from conftest import (REPO, SCRIPTS, assert_clean_error, assert_same_weights, content_sha256, load_script,
-                      only_run_dir, run_script)
+from conftest import (REPO, SCRIPTS, assert_clean_error, assert_same_pusht_scores, assert_same_weights,
+                      content_sha256, load_script, only_run_dir, run_script)
 
 each_script = pytest.mark.parametrize("script", SCRIPTS)
 NETWORK_NAME = {"dit1dlnet_pusht": "DiT1dLnet", "diffusion_policy_unet": "ConditionalUnet1D",
@@ -59,8 +59,9 @@ def test_smoke_train_eval_and_same_seed_same_losses(script, pusht_zarr, tmp_path
     losses = tensorboard_scalars(run_dir, "losses/loss")
     assert len(losses) == 4
     assert losses == tensorboard_scalars(other, "losses/loss")
-    assert json.loads((other / "eval.json").read_text())["evaluations"][-1]["scores"] == \
-        report["evaluations"][-1]["scores"]
+    again = json.loads((other / "eval.json").read_text())["evaluations"][-1]
+    assert_same_pusht_scores(again["scores"], report["evaluations"][-1]["scores"])
+    assert again["successes"] == report["evaluations"][-1]["successes"]
     videos = sorted(glob.glob(str(other / "videos" / "*" / "*.mp4")))
     assert [Path(v).parent.name for v in videos] == ["2", "4"]
     assert all(os.path.getsize(v) > 0 for v in videos)
@@ -112,7 +113,8 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(script, pusht_zarr,
     assert proc.returncode == 0, proc.stderr
     evaluated = json.loads((only_run_dir(elsewhere) / "eval.json").read_text())
     assert evaluated["evaluations"][0]["step"] == 6
-    assert evaluated["evaluations"][0]["scores"] == report["evaluations"][-1]["scores"]
+    assert_same_pusht_scores(evaluated["evaluations"][0]["scores"], report["evaluations"][-1]["scores"])
+    assert evaluated["evaluations"][0]["successes"] == report["evaluations"][-1]["successes"]
     assert evaluated["dataset"] == dataset  # the checkpoint's training data, though none is in reach here
 
 
