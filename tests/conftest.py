@@ -8,6 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+
+# In-process tests train and sample tiny networks: one torch thread, as the subprocess runs get with --num-threads 1.
+# With two OpenMP threads, every parallel region waits for both to be scheduled at once, and beside a training run
+# on a 2-core machine the UNet's learning test slowed from seconds to about 48 s per step (libgomp's barrier in
+# oneDNN's convolution backward).
+torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_PUSHT = next((p for p in (REPO / "data" / "pusht" / "pusht_cchi_v7_replay.zarr",
