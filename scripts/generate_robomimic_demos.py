@@ -12,7 +12,8 @@ What it does
   * A waypoint expert reads the true object poses from the simulator (approach above the object, descend, close,
     lift, carry to the target, release, retreat), interpolates between waypoints (linear in position, slerp in
     orientation) and keeps the gripper pointing down, with the yaw matched to the object (cube face, nut handle).
-  * Only episodes that end in `env._check_success()` are kept; the expert success rate (kept / attempted) and the
+  * Only episodes that end in `env._check_success()` are kept; the expert success rate (kept / attempted), each
+    failed attempt (its operator, its steps, and whether it ran out of steps or its plan ended unsolved) and the
     wall time are printed and stored as attrs on `data`.
   * `--quality mh` replays the same expert through three operator classes (better / okay / worse) that are slower,
     noisier (temporally correlated action noise) and hesitant (pauses, an occasional release-and-regrasp), and
@@ -643,8 +644,10 @@ def delta_action(env, robot: int, a: np.ndarray) -> np.ndarray:
 # One episode
 
 
-def rollout(env, task: Task, op: Operator, rng: np.random.Generator) -> Optional[dict]:
-    """Run the expert once; return the recorded episode if it ends in success, else None."""
+def rollout(env, task: Task, op: Operator, rng: np.random.Generator,
+            failures: Optional[list] = None) -> Optional[dict]:
+    """Run the expert once; return the recorded episode if it ends in success, else None (and append to `failures`
+    how the attempt failed: the steps it took, and whether it ran out of steps or its plan ended unsolved)."""
     obs = env.reset()
     keys = obs_keys(env)
     speed = (1 + (op.speed - 1) * task.mh_pace) * (1 + rng.uniform(-1, 1) * op.speed_jitter * task.mh_pace)
@@ -655,10 +658,11 @@ def rollout(env, task: Task, op: Operator, rng: np.random.Generator) -> Optional
     ep = dict(states=[], actions_abs=[], actions=[], rewards=[], dones=[], obs=[], next_obs=[])
     noise = np.zeros((len(arms), 6))
     sigma = np.array([op.noise_pos] * 3 + [op.noise_rot] * 3)  # stationary std of the AR(1) noise below
-    solved = 0
+    solved, plan_ended = 0, False
     for _ in range(task.max_steps):
         a = next(plan, None)
         if a is None:
+            plan_ended = True
             break
         # Correlated (AR(1)) noise drifts like a hand would instead of jittering every step.
         noise = 0.8 * noise + 0.6 * rng.normal(size=noise.shape) * sigma
@@ -681,6 +685,8 @@ def rollout(env, task: Task, op: Operator, rng: np.random.Generator) -> Optional
         if solved >= SUCCESS_HOLD:
             break
     if solved == 0:  # only episodes that end solved are kept
+        if failures is not None:
+            failures.append({"operator": op.name, "steps": len(ep["actions"]), "ran_out_of_steps": not plan_ended})
         return None
     ep["dones"][-1] = 1
     ep["model_file"] = env.sim.model.get_xml()
@@ -730,14 +736,15 @@ def generate(args: Args):
 
     start = time.time()
     tmp = out.with_suffix(".hdf5.tmp")  # renamed on completion, so a crash never leaves a half file at `out`
-    names, op_of, total, attempts = [], {}, 0, 0
+    names, op_of, total, attempts, failures = [], {}, 0, 0, []
     with h5py.File(tmp, "w") as f, tqdm(total=args.num_demos, desc=f"{args.task}-{args.quality}") as bar:
         data = f.create_group("data")
         while len(names) < args.num_demos and attempts < max_attempts:
             cls = classes[len(names) % len(classes)]  # round-robin keeps the classes balanced among kept demos
             attempts += 1
-            ep = rollout(env, task, OPERATORS[cls] if cls else PROFICIENT, rng)
+            ep = rollout(env, task, OPERATORS[cls] if cls else PROFICIENT, rng, failures)
             if ep is None:
+                failures[-1]["attempt"] = attempts
                 continue
             name = f"demo_{len(names)}"
             write_demo(data.create_group(name), ep)
@@ -752,6 +759,7 @@ def generate(args: Args):
         data.attrs["total"] = total
         data.attrs["attempts"] = attempts
         data.attrs["expert_success_rate"] = len(names) / max(attempts, 1)
+        data.attrs["failed_attempts"] = json.dumps(failures)
         data.attrs["generation_seconds"] = elapsed
         data.attrs["seed"] = args.seed
         data.attrs["quality"] = args.quality
@@ -766,6 +774,10 @@ def generate(args: Args):
             f.create_dataset(f"mask/{k}", data=np.array(v, dtype="S"))
     summary = (f"kept {len(names)} / {attempts} attempts: expert success rate {len(names) / max(attempts, 1):.3f}, "
                f"{total} samples, {elapsed:.1f} s")
+    for fail in failures:  # what blocked the expert, per failed attempt
+        print(f"failed attempt {fail['attempt']} ({fail['operator']} operator): "
+              + ("ran out of steps" if fail["ran_out_of_steps"] else "the plan ended unsolved")
+              + f" after {fail['steps']} steps")
     if len(names) < args.num_demos:
         # A short dataset never lands where the training scripts look for data: it is kept beside it, named so.
         partial = out.with_suffix(".partial.hdf5")

@@ -1,10 +1,12 @@
 """scripts/generate_robomimic_demos.py end to end: two scripted Lift demos into a temporary file, the robomimic
 HDF5 structure, replay through --validate, reproducibility, and a clean error for a file with a missing key."""
+import functools
 import json
 import os
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -46,6 +48,8 @@ def test_structure(lift_file):
         assert kwargs["robots"] == "Panda" and kwargs["control_freq"] == 20
         assert kwargs["controller_configs"]["body_parts"]["right"]["input_type"] == "absolute"
         assert 0 < data.attrs["expert_success_rate"] <= 1 and data.attrs["attempts"] >= 2
+        failed = json.loads(data.attrs["failed_attempts"])  # one record per attempt that was not kept
+        assert len(failed) == data.attrs["attempts"] - 2
         demos = sorted(k for k in data if k.startswith("demo_"))
         assert demos == ["demo_0", "demo_1"]
         total = 0
@@ -227,16 +231,58 @@ def test_task_scaling_of_the_mh_operators():
     assert len(full) > len(proficient)
 
 
+@functools.lru_cache(maxsize=None)
+def expert_episode(task_name: str):
+    """One proficient episode from the env's first initial state (seed 0), and the env it ended in."""
+    g = load_script("generate_robomimic_demos", SCRIPT)
+    task = g.TASKS[task_name]
+    env = g.make_env(task.env_name, g.env_kwargs_for(task), seed=0)
+    return g.rollout(env, task, g.PROFICIENT, np.random.default_rng(1)), env
+
+
 @pytest.mark.parametrize("task_name", ["transport", "tool_hang"])
 def test_the_two_long_experts_solve_an_episode(task_name):
     """The transport and tool_hang experts, run once from the env's first initial state (seed 0), must end in the
     env's own success check within the 700 steps an evaluation episode allows; the recorded episode must be as long
     as its actions and end with done = 1."""
-    g = load_script("generate_robomimic_demos", SCRIPT)
-    task = g.TASKS[task_name]
-    env = g.make_env(task.env_name, g.env_kwargs_for(task), seed=0)
-    ep = g.rollout(env, task, g.PROFICIENT, np.random.default_rng(1))
+    ep, env = expert_episode(task_name)
     assert ep is not None, f"{task_name}: the expert failed from seed 0's first state"
     assert env._check_success()
     assert len(ep["actions"]) <= 700 and len(ep["states"]) == len(ep["actions"])
     assert ep["dones"][-1] == 1 and sum(ep["dones"]) >= 1
+
+
+def test_transport_progress_reads_the_sub_tasks_of_a_real_episode():
+    """benchmarks/transport_progress.py reads how far a transport episode got from its observation. On the expert's
+    real episode: nothing is done at reset, everything at the end (where the env's own success check holds), and
+    the sub-tasks first show done in the order the expert's plan does them (lid off, hammer out of the start bin,
+    hammer across the gap, hammer in the target bin; the trash cube before the hammer lands)."""
+    progress = load_script("transport_progress", REPO / "benchmarks" / "transport_progress.py")
+    ep, env = expert_episode("transport")
+    assert ep is not None and env._check_success()
+    seen = [progress.stages(o["object"]) for o in [ep["obs"][0], *ep["next_obs"]]]
+    assert not any(seen[0].values()), seen[0]
+    assert all(seen[-1].values()), seen[-1]
+    first = {s: next(t for t, d in enumerate(seen) if d[s]) for s in progress.STAGES}
+    assert 0 < first["lid_off"] < first["hammer_out"] < first["hammer_across"] < first["hammer_binned"], first
+    assert first["trash_binned"] < first["hammer_binned"], first
+    with pytest.raises(ValueError, match="41-value object state"):
+        progress.stages(ep["obs"][0]["object"][:20])
+
+
+def test_a_failed_attempt_is_recorded_with_how_it_failed():
+    """rollout returns None for an unsolved attempt and records why: out of steps (Lift's expert cut off after 5
+    steps) or a plan that ended unsolved (an expert that only holds still for 12 steps)."""
+    g = load_script("generate_robomimic_demos", SCRIPT)
+    task = g.TASKS["lift"]
+    env = g.make_env(task.env_name, g.env_kwargs_for(task), seed=0)
+    failures = []
+    assert g.rollout(env, replace(task, max_steps=5), g.PROFICIENT, np.random.default_rng(0), failures) is None
+
+    def idle(env, arms):
+        yield from arms[0].hold(12)
+
+    worse = g.OPERATORS["worse"]
+    assert g.rollout(env, replace(task, expert=idle), worse, np.random.default_rng(0), failures) is None
+    assert failures == [{"operator": "proficient", "steps": 5, "ran_out_of_steps": True},
+                        {"operator": "worse", "steps": 12, "ran_out_of_steps": False}]
