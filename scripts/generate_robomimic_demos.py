@@ -35,7 +35,8 @@ Expert status (measured on a shared 2-core machine; commands and times in docs/r
   * lift: 20/20 attempts succeeded (ph), 12/12 (mh).   * can: 10/10 (ph), 6/6 (mh).
   * square: 10/10 (ph), 6/6 (mh).
   * transport (two Pandas, lid off, trash to the trash bin, hammer handed over and lowered into the target bin),
-    capped at the 700 steps an evaluation episode gets: 16/16 (ph, seed 3), 24/25 (mh, seed 3).
+    capped at the 700 steps an evaluation episode gets: 16/16 (ph, seed 3), 200/202 (ph, seed 0), 24/25 (mh, seed 3),
+    200/211 (mh, seed 4).
   * tool_hang (frame stood up with a tilted wrist and pushed into the stand, tool swung onto the frame's hook),
     capped at 700 steps: 20/21 (ph, seed 1), 30/33 (ph, seed 2).
 

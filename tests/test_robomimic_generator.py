@@ -286,3 +286,18 @@ def test_a_failed_attempt_is_recorded_with_how_it_failed():
     assert g.rollout(env, replace(task, expert=idle), worse, np.random.default_rng(0), failures) is None
     assert failures == [{"operator": "proficient", "steps": 5, "ran_out_of_steps": True},
                         {"operator": "worse", "steps": 12, "ran_out_of_steps": False}]
+
+
+def test_transport_expert_attempts_watches_without_changing_the_attempt():
+    """benchmarks/transport_expert_attempts.py runs the generator's rollout with a step watcher: the watched attempt
+    must be the unwatched one (same length, kept), and the steps at which it saw each sub-task must be those read
+    from the episode's recorded observations."""
+    tool = load_script("transport_expert_attempts", REPO / "benchmarks" / "transport_expert_attempts.py")
+    ep, _ = expert_episode("transport")
+    task = tool.gen.TASKS["transport"]
+    env = tool.gen.make_env(task.env_name, tool.gen.env_kwargs_for(task), seed=0)
+    record = tool.attempt(env, task, tool.gen.PROFICIENT, np.random.default_rng(1))
+    assert record["kept"] and record["failure"] is None and record["steps"] == len(ep["actions"])
+    seen = [tool.progress.stages(o["object"]) for o in ep["next_obs"]]
+    assert record["first"] == {s: next(t + 1 for t, d in enumerate(seen) if d[s]) for s in tool.progress.STAGES}
+    assert env.step.__name__ == "step"  # the watcher is taken off again

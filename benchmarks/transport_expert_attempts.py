@@ -1,0 +1,79 @@
+"""Where the scripted transport expert's attempts fail: run N attempts of one operator class and print, per attempt,
+whether it was kept, its steps, the step at which each sub-task first showed done (benchmarks/transport_progress.py's
+reading of the observation) and where the hammer ended. Nothing is written. The attempts run the generator's own
+`rollout` (scripts/generate_robomimic_demos.py), seeded as it seeds them, but all of one operator class, so they are
+not the attempts of a generator run with the same seed, which takes the classes in turn.
+
+    python benchmarks/transport_expert_attempts.py --operator worse --attempts 40 --seed 7
+"""
+import importlib.util
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import tyro
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def load(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+gen = load("generate_robomimic_demos", REPO / "scripts" / "generate_robomimic_demos.py")
+progress = load("transport_progress", REPO / "benchmarks" / "transport_progress.py")
+
+
+@dataclass
+class Args:
+    operator: Literal["proficient", "better", "okay", "worse"] = "worse"
+    attempts: int = 40
+    seed: int = 0
+    """the env's and the operators' seed, as the generator's --seed"""
+
+
+def attempt(env, task, op, rng) -> dict:
+    """One expert attempt, watched step by step: kept or not, how it failed, and when each sub-task first showed."""
+    first, steps, step = {}, [0], env.step
+
+    def watched(action):
+        out = step(action)
+        steps[0] += 1
+        for name, done in progress.stages(out[0]["object-state"]).items():
+            if done and name not in first:
+                first[name] = steps[0]
+        return out
+
+    env.step = watched
+    try:
+        failures = []
+        kept = gen.rollout(env, task, op, rng, failures) is not None
+    finally:
+        env.step = step
+    hammer = env.sim.data.body_xpos[env.transport.payload_body_id]
+    return {"kept": kept, "steps": steps[0], "failure": failures[0] if failures else None, "first": first,
+            "hammer_end": np.round(hammer, 3).tolist()}
+
+
+def main(args: Args):
+    task = gen.TASKS["transport"]
+    env = gen.make_env(task.env_name, gen.env_kwargs_for(task), seed=args.seed)
+    rng = np.random.default_rng(args.seed + 1)  # as the generator seeds its operator rng
+    op = gen.PROFICIENT if args.operator == "proficient" else gen.OPERATORS[args.operator]
+    kept = 0
+    for i in range(args.attempts):
+        start = time.time()
+        record = attempt(env, task, op, rng)
+        kept += record["kept"]
+        print(json.dumps({"attempt": i + 1, **record, "seconds": round(time.time() - start, 1)}), flush=True)
+    print(f"kept {kept} / {args.attempts} attempts of the {args.operator} operator (seed {args.seed})")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
