@@ -1,6 +1,7 @@
 """Where the scripted transport expert's attempts fail: run N attempts of one operator class and print, per attempt,
 whether it was kept, its steps, the step at which each sub-task first showed done (benchmarks/transport_progress.py's
-reading of the observation) and where the hammer ended. Nothing is written. The attempts run the generator's own
+reading of the observation), where the hammer ended, and how many steps each arm's wrist (Panda joint 6, the one
+that flexes the hand down) spent at its upper limit, with the last such step. Nothing is written. The attempts run the generator's own
 `rollout` (scripts/generate_robomimic_demos.py), seeded as it seeds them, but all of one operator class, so they are
 not the attempts of a generator run with the same seed, which takes the classes in turn.
 
@@ -38,9 +39,25 @@ class Args:
     """the env's and the operators' seed, as the generator's --seed"""
 
 
+WRIST = 5  # Panda joint 6 (0-based 5 of the arm's 7): a hand pointing down low and close to the base needs it high
+AT_LIMIT = 0.01  # rad: within this of its upper limit counts as at the limit
+
+
+def wrist_joints(env) -> list:
+    """(qpos address, upper limit) of each arm's joint 6, looked up by the joint's name in the MuJoCo model."""
+    m = env.sim.model
+    out = []
+    for robot in env.robots:
+        jid = m.joint_name2id(robot.robot_joints[WRIST])
+        out.append((int(m.jnt_qposadr[jid]), float(m.jnt_range[jid][1])))
+    return out
+
+
 def attempt(env, task, op, rng) -> dict:
-    """One expert attempt, watched step by step: kept or not, how it failed, and when each sub-task first showed."""
+    """One expert attempt, watched step by step: kept or not, how it failed, when each sub-task first showed, and the
+    steps (count, last) at which each arm's wrist was at its joint limit."""
     first, steps, step = {}, [0], env.step
+    limit_steps = [[] for _ in env.robots]
 
     def watched(action):
         out = step(action)
@@ -48,6 +65,9 @@ def attempt(env, task, op, rng) -> dict:
         for name, done in progress.stages(out[0]["object-state"]).items():
             if done and name not in first:
                 first[name] = steps[0]
+        for arm, (adr, upper) in enumerate(wrist_joints(env)):  # env.sim is rebuilt at each reset: look up per step
+            if env.sim.data.qpos[adr] > upper - AT_LIMIT:
+                limit_steps[arm].append(steps[0])
         return out
 
     env.step = watched
@@ -58,7 +78,8 @@ def attempt(env, task, op, rng) -> dict:
         env.step = step
     hammer = env.sim.data.body_xpos[env.transport.payload_body_id]
     return {"kept": kept, "steps": steps[0], "failure": failures[0] if failures else None, "first": first,
-            "hammer_end": np.round(hammer, 3).tolist()}
+            "hammer_end": np.round(hammer, 3).tolist(),
+            "wrist_at_limit": [{"steps": len(s), "last": s[-1] if s else None} for s in limit_steps]}
 
 
 def main(args: Args):
@@ -66,13 +87,18 @@ def main(args: Args):
     env = gen.make_env(task.env_name, gen.env_kwargs_for(task), seed=args.seed)
     rng = np.random.default_rng(args.seed + 1)  # as the generator seeds its operator rng
     op = gen.PROFICIENT if args.operator == "proficient" else gen.OPERATORS[args.operator]
-    kept = 0
+    kept, pinned = 0, {True: 0, False: 0}
     for i in range(args.attempts):
         start = time.time()
         record = attempt(env, task, op, rng)
         kept += record["kept"]
+        # robot1's wrist still at its limit after robot0 has lifted the hammer out (the handover is still to come)
+        last, out = record["wrist_at_limit"][1]["last"], record["first"].get("hammer_out")
+        pinned[record["kept"]] += last is not None and out is not None and last > out
         print(json.dumps({"attempt": i + 1, **record, "seconds": round(time.time() - start, 1)}), flush=True)
-    print(f"kept {kept} / {args.attempts} attempts of the {args.operator} operator (seed {args.seed})")
+    print(f"kept {kept} / {args.attempts} attempts of the {args.operator} operator (seed {args.seed}); robot1's wrist "
+          f"at its joint limit after the hammer was out: {pinned[True]} of the {kept} kept, {pinned[False]} of the "
+          f"{args.attempts - kept} failed")
 
 
 if __name__ == "__main__":

@@ -290,8 +290,8 @@ def test_a_failed_attempt_is_recorded_with_how_it_failed():
 
 def test_transport_expert_attempts_watches_without_changing_the_attempt():
     """benchmarks/transport_expert_attempts.py runs the generator's rollout with a step watcher: the watched attempt
-    must be the unwatched one (same length, kept), and the steps at which it saw each sub-task must be those read
-    from the episode's recorded observations."""
+    must be the unwatched one (same length, kept), and the steps at which it saw each sub-task, and those at which
+    each arm's wrist was at its joint limit, must be those read from the episode's recorded observations."""
     tool = load_script("transport_expert_attempts", REPO / "benchmarks" / "transport_expert_attempts.py")
     ep, _ = expert_episode("transport")
     task = tool.gen.TASKS["transport"]
@@ -300,4 +300,32 @@ def test_transport_expert_attempts_watches_without_changing_the_attempt():
     assert record["kept"] and record["failure"] is None and record["steps"] == len(ep["actions"])
     seen = [tool.progress.stages(o["object"]) for o in ep["next_obs"]]
     assert record["first"] == {s: next(t + 1 for t, d in enumerate(seen) if d[s]) for s in tool.progress.STAGES}
+    # the wrist watch against the recorded observations and the Panda's documented joint-6 limit (3.7525 rad)
+    for arm in range(2):
+        at_limit = [t + 1 for t, o in enumerate(ep["next_obs"]) if o[f"robot{arm}_joint_pos"][5] > 3.7525 - 0.01]
+        assert record["wrist_at_limit"][arm] == {"steps": len(at_limit), "last": at_limit[-1] if at_limit else None}
     assert env.step.__name__ == "step"  # the watcher is taken off again
+
+
+def test_transport_demo_margins_reads_a_real_episode():
+    """benchmarks/transport_demo_margins.py reads a demo's recorded states. On the expert's real episode its readings
+    must match the ones taken another way: the gripper closes against the fingers' own closing in the recorded
+    observation (the finger gap falling through 6 cm), robot1's wrist at its hammer close and its steps at the
+    joint limit against the observation's robot1_joint_pos and the Panda's documented joint-6 limit (3.7525 rad),
+    and the release height must lie between the bin's floor and its walls' top (0.15 m)."""
+    tool = load_script("transport_demo_margins", REPO / "benchmarks" / "transport_demo_margins.py")
+    ep, _ = expert_episode("transport")
+    task = tool.gen.TASKS["transport"]
+    env = tool.gen.make_env(task.env_name, tool.gen.env_kwargs_for(task))
+    actions_abs = np.array(ep["actions_abs"])
+    row = tool.demo_margins(env, np.array(ep["states"]), actions_abs, ep["model_file"])
+    obs = {k: np.stack([o[k] for o in ep["obs"]]) for k in ("robot0_gripper_qpos", "robot1_gripper_qpos",
+                                                              "robot1_joint_pos")}
+    for arm in range(2):
+        gap = obs[f"robot{arm}_gripper_qpos"] @ np.array([1.0, -1.0])
+        assert row["closes"][arm] == int(((gap[1:] < 0.06) & (gap[:-1] >= 0.06)).sum()), (arm, row)
+    robot1_close = int(np.flatnonzero((actions_abs[1:, 13] > 0) & (actions_abs[:-1, 13] < 0))[-1]) + 1
+    assert row["wrist_close"] == pytest.approx(obs["robot1_joint_pos"][robot1_close, 5], abs=1e-4)
+    assert row["limit_steps"][1] == int((obs["robot1_joint_pos"][:, 5] > 3.7525 - 0.01).sum())
+    assert -0.01 < row["release_height"] < 0.15, row
+    assert row["steps"] == len(ep["actions"])
