@@ -54,11 +54,19 @@ def closes(grip: np.ndarray) -> np.ndarray:
     return np.flatnonzero(shut & ~np.concatenate([[False], shut[:-1]]))
 
 
+def hammer_height(env) -> float:
+    """The hammer's lowest point above the target bin's floor (m), in the env's current state."""
+    sim, tr = env.sim, env.transport
+    base = tr.target_bin_base_geom_ids[0]
+    floor = sim.data.geom_xpos[base][2] + sim.model.geom_size[base][2]
+    return round(gen.lowest_point(sim, tr.payload_body_id) - floor, 4)
+
+
 def demo_margins(env, states: np.ndarray, actions_abs: np.ndarray, model_file: str) -> dict:
     env.reset()
     env.reset_from_xml_string(model_file)
     env.sim.reset()
-    sim, tr = env.sim, env.transport
+    sim = env.sim
     m = sim.model
     wrists = [m.joint_name2id(r.robot_joints[WRIST]) for r in env.robots]
     adr = [int(m.jnt_qposadr[j]) for j in wrists]
@@ -68,12 +76,10 @@ def demo_margins(env, states: np.ndarray, actions_abs: np.ndarray, model_file: s
     opened = np.flatnonzero((actions_abs[1:, 13] < 0) & (actions_abs[:-1, 13] > 0)) + 1  # robot1 opening
     sim.set_state_from_flattened(states[opened[-1]])
     sim.forward()
-    base = tr.target_bin_base_geom_ids[0]
-    floor = sim.data.geom_xpos[base][2] + m.geom_size[base][2]
     return {"steps": len(actions_abs), "closes": [len(s) for s in shut],
             "wrist_close": round(float(qpos[shut[1][-1], adr[1]]), 4),
             "limit_steps": [int((qpos[:, a] > u - AT_LIMIT).sum()) for a, u in zip(adr, upper)],
-            "release_height": round(gen.lowest_point(sim, tr.payload_body_id) - floor, 4)}
+            "release_height": hammer_height(env)}
 
 
 def summary(rows: list) -> dict:

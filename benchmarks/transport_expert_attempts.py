@@ -1,18 +1,21 @@
 """Where the scripted transport expert's attempts fail: run N attempts of one operator class and print, per attempt,
 whether it was kept, its steps, the step at which each sub-task first showed done (benchmarks/transport_progress.py's
-reading of the observation), where the hammer ended, and how many steps each arm's wrist (Panda joint 6, the one
-that flexes the hand down) spent at its upper limit, with the last such step. Nothing is written. The attempts run the generator's own
-`rollout` (scripts/generate_robomimic_demos.py), seeded as it seeds them, but all of one operator class, so they are
-not the attempts of a generator run with the same seed, which takes the classes in turn.
+reading of the observation), where the hammer ended, how many steps each arm's wrist (Panda joint 6, the joint that
+flexes the hand down) spent at its upper limit, with the last such step, and how high above the target bin's floor
+the hammer was when robot1 last opened its hand. Nothing is written. The attempts run the generator's own `rollout`
+(scripts/generate_robomimic_demos.py), seeded as it seeds them, but all of one operator class, so they are not the
+attempts of a generator run with the same seed, which takes the classes in turn. `--mh-pace` and `--mh-noise` try
+other values of transport's Task.mh_pace and Task.mh_noise on the same states.
 
     python benchmarks/transport_expert_attempts.py --operator worse --attempts 40 --seed 7
+    python benchmarks/transport_expert_attempts.py --operator worse --attempts 36 --seed 7 --mh-pace 0.2
 """
 import importlib.util
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Optional
 
 import numpy as np
 import tyro
@@ -29,6 +32,7 @@ def load(name: str, path: Path):
 
 gen = load("generate_robomimic_demos", REPO / "scripts" / "generate_robomimic_demos.py")
 progress = load("transport_progress", REPO / "benchmarks" / "transport_progress.py")
+margins = load("transport_demo_margins", REPO / "benchmarks" / "transport_demo_margins.py")
 
 
 @dataclass
@@ -37,10 +41,17 @@ class Args:
     attempts: int = 40
     seed: int = 0
     """the env's and the operators' seed, as the generator's --seed"""
+    mh_pace: Optional[float] = None
+    """override transport's Task.mh_pace (how much of an mh operator's slowness and hesitation applies)"""
+    mh_noise: Optional[float] = None
+    """override transport's Task.mh_noise (how much of its hand noise applies)"""
 
 
 WRIST = 5  # Panda joint 6 (0-based 5 of the arm's 7): a hand pointing down low and close to the base needs it high
 AT_LIMIT = 0.01  # rad: within this of its upper limit counts as at the limit
+# A wrist at its limit this long is stuck there (kept demos of the ph and mh files spend at most 26 steps at it:
+# benchmarks/transport_demo_margins.py), not passing through it while reaching low near the base.
+STUCK = 100
 
 
 def wrist_joints(env) -> list:
@@ -55,11 +66,16 @@ def wrist_joints(env) -> list:
 
 def attempt(env, task, op, rng) -> dict:
     """One expert attempt, watched step by step: kept or not, how it failed, when each sub-task first showed, and the
-    steps (count, last) at which each arm's wrist was at its joint limit."""
+    steps (count, last) at which each arm's wrist was at its joint limit, and the hammer's height above the target
+    bin's floor when robot1 last opened its hand."""
     first, steps, step = {}, [0], env.step
     limit_steps = [[] for _ in env.robots]
+    grip1, released = [-1.0], [None]
 
     def watched(action):
+        if grip1[0] > 0 > action[13]:  # robot1's gripper command switches to open: read before the step runs
+            released[0] = margins.hammer_height(env)
+        grip1[0] = action[13]
         out = step(action)
         steps[0] += 1
         for name, done in progress.stages(out[0]["object-state"]).items():
@@ -79,11 +95,19 @@ def attempt(env, task, op, rng) -> dict:
     hammer = env.sim.data.body_xpos[env.transport.payload_body_id]
     return {"kept": kept, "steps": steps[0], "failure": failures[0] if failures else None, "first": first,
             "hammer_end": np.round(hammer, 3).tolist(),
-            "wrist_at_limit": [{"steps": len(s), "last": s[-1] if s else None} for s in limit_steps]}
+            "wrist_at_limit": [{"steps": len(s), "last": s[-1] if s else None} for s in limit_steps],
+            "last_release_height": released[0]}
+
+
+def transport_task(mh_pace: Optional[float] = None, mh_noise: Optional[float] = None):
+    """The generator's transport task, with mh_pace / mh_noise replaced where given."""
+    task = gen.TASKS["transport"]
+    return replace(task, mh_pace=task.mh_pace if mh_pace is None else mh_pace,
+                   mh_noise=task.mh_noise if mh_noise is None else mh_noise)
 
 
 def main(args: Args):
-    task = gen.TASKS["transport"]
+    task = transport_task(args.mh_pace, args.mh_noise)
     env = gen.make_env(task.env_name, gen.env_kwargs_for(task), seed=args.seed)
     rng = np.random.default_rng(args.seed + 1)  # as the generator seeds its operator rng
     op = gen.PROFICIENT if args.operator == "proficient" else gen.OPERATORS[args.operator]
@@ -92,13 +116,11 @@ def main(args: Args):
         start = time.time()
         record = attempt(env, task, op, rng)
         kept += record["kept"]
-        # robot1's wrist still at its limit after robot0 has lifted the hammer out (the handover is still to come)
-        last, out = record["wrist_at_limit"][1]["last"], record["first"].get("hammer_out")
-        pinned[record["kept"]] += last is not None and out is not None and last > out
+        pinned[record["kept"]] += record["wrist_at_limit"][1]["steps"] > STUCK
         print(json.dumps({"attempt": i + 1, **record, "seconds": round(time.time() - start, 1)}), flush=True)
-    print(f"kept {kept} / {args.attempts} attempts of the {args.operator} operator (seed {args.seed}); robot1's wrist "
-          f"at its joint limit after the hammer was out: {pinned[True]} of the {kept} kept, {pinned[False]} of the "
-          f"{args.attempts - kept} failed")
+    print(f"kept {kept} / {args.attempts} attempts of the {args.operator} operator (seed {args.seed}, mh_pace "
+          f"{task.mh_pace}, mh_noise {task.mh_noise}); robot1's wrist at its joint limit for more than {STUCK} steps "
+          f"in {pinned[True]} of the {kept} kept and {pinned[False]} of the {args.attempts - kept} failed")
 
 
 if __name__ == "__main__":

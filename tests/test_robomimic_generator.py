@@ -305,6 +305,13 @@ def test_transport_expert_attempts_watches_without_changing_the_attempt():
         at_limit = [t + 1 for t, o in enumerate(ep["next_obs"]) if o[f"robot{arm}_joint_pos"][5] > 3.7525 - 0.01]
         assert record["wrist_at_limit"][arm] == {"steps": len(at_limit), "last": at_limit[-1] if at_limit else None}
     assert env.step.__name__ == "step"  # the watcher is taken off again
+    # the release height, read live, against transport_demo_margins.py's reading of the recorded state
+    states, actions_abs = np.array(ep["states"]), np.array(ep["actions_abs"])
+    assert record["last_release_height"] == tool.margins.demo_margins(env, states, actions_abs,
+                                                                      ep["model_file"])["release_height"]
+    assert tool.transport_task() == task  # --mh-pace / --mh-noise replace only what they name
+    assert tool.transport_task(mh_pace=0.2) == replace(task, mh_pace=0.2)
+    assert tool.transport_task(mh_noise=0.35) == replace(task, mh_noise=0.35)
 
 
 def test_transport_demo_margins_reads_a_real_episode():
