@@ -310,7 +310,7 @@ def test_transport_expert_attempts_watches_without_changing_the_attempt():
     assert record["last_release_height"] == tool.margins.demo_margins(env, states, actions_abs,
                                                                       ep["model_file"])["release_height"]
     assert tool.transport_task() == task  # --mh-pace / --mh-noise replace only what they name
-    assert tool.transport_task(mh_pace=0.2) == replace(task, mh_pace=0.2)
+    assert tool.transport_task(mh_pace=0.15) == replace(task, mh_pace=0.15)
     assert tool.transport_task(mh_noise=0.35) == replace(task, mh_noise=0.35)
 
 
