@@ -569,8 +569,8 @@ class Task:
     # How much of an mh operator's extra slowness (speed - 1, the speed jitter) and hesitation (the chances of a
     # pause and of a regrasp) applies on this task, and how much of its hand noise; 1 for the short tasks.
     # Transport's proficient plan already takes ~480 of the 700 steps an evaluation allows, and its mid-air handover
-    # has millimetres to spare, so its operators differ in pace and hesitation by a fifth as much, in noise by half
-    # (a quarter as much in pace kept 29 and a fifth 32 of the same 36 `worse` attempts; docs/robomimic_data.md).
+    # has millimetres to spare, so its operators differ in pace and hesitation by a quarter as much, in noise by half.
+    # (A fifth as much in pace was tried and kept no more demos on new states; docs/robomimic_data.md.)
     mh_pace: float = 1.0
     mh_noise: float = 1.0
 
@@ -580,7 +580,7 @@ TASKS: Dict[str, Task] = {
     "can": Task("PickPlaceCan", expert_can, 600),
     "square": Task("NutAssemblySquare", expert_square, 700),
     "tool_hang": Task("ToolHang", expert_tool_hang, 700),
-    "transport": Task("TwoArmTransport", expert_transport, 700, robots=["Panda", "Panda"], mh_pace=0.2,
+    "transport": Task("TwoArmTransport", expert_transport, 700, robots=["Panda", "Panda"], mh_pace=0.25,
                       mh_noise=0.5),
 }
 
