@@ -30,9 +30,9 @@ def load(name: str, path: Path):
     return module
 
 
-gen = load("generate_robomimic_demos", REPO / "scripts" / "generate_robomimic_demos.py")
 progress = load("transport_progress", REPO / "benchmarks" / "transport_progress.py")
 margins = load("transport_demo_margins", REPO / "benchmarks" / "transport_demo_margins.py")
+gen = margins.gen  # the generator module, loaded once (margins loads it)
 
 
 @dataclass
@@ -47,8 +47,6 @@ class Args:
     """override transport's Task.mh_noise (how much of its hand noise applies)"""
 
 
-WRIST = 5  # Panda joint 6 (0-based 5 of the arm's 7): a hand pointing down low and close to the base needs it high
-AT_LIMIT = 0.01  # rad: within this of its upper limit counts as at the limit
 # A wrist at its limit this long is stuck there (kept demos of the ph and mh files spend at most 26 steps at it:
 # benchmarks/transport_demo_margins.py), not passing through it while reaching low near the base.
 STUCK = 100
@@ -59,7 +57,7 @@ def wrist_joints(env) -> list:
     m = env.sim.model
     out = []
     for robot in env.robots:
-        jid = m.joint_name2id(robot.robot_joints[WRIST])
+        jid = m.joint_name2id(robot.robot_joints[margins.WRIST])
         out.append((int(m.jnt_qposadr[jid]), float(m.jnt_range[jid][1])))
     return out
 
@@ -82,7 +80,7 @@ def attempt(env, task, op, rng) -> dict:
             if done and name not in first:
                 first[name] = steps[0]
         for arm, (adr, upper) in enumerate(wrist_joints(env)):  # env.sim is rebuilt at each reset: look up per step
-            if env.sim.data.qpos[adr] > upper - AT_LIMIT:
+            if env.sim.data.qpos[adr] > upper - margins.AT_LIMIT:
                 limit_steps[arm].append(steps[0])
         return out
 
