@@ -386,12 +386,28 @@ def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
         yield from a0.move(handover - offset, rot_z(turn) @ a0.rot, steps=50)
         yield from a0.settle()
 
+    base1 = sim.data.body_xpos[sim.model.body_name2id(env.robots[1].robot_model.root_body)].copy()
+
+    def trash_rot():
+        """The trash cube lies low and close to robot1's base (about 0.4 m out, 8 cm below it), where a straight
+        top-down hand needs more of robot1's wrist (Panda joint 6) than its 3.75 rad limit. On the limit the
+        controller turns the other joints instead, the hand stops short of the cube, and the arm can stay twisted
+        for the rest of the episode (docs/robomimic_data.md). So the fingers close across the pair of faces nearest
+        the direction tangential to the base, and the hand tilts 15 degrees about that closing axis, fingertips
+        towards the base: the finger pads stay parallel to the faces, and the wrist stays off its limit."""
+        cube = sim.data.body_xpos[tr.trash_body_id]
+        inwards = (base1 - cube)[:2]
+        tangential = np.arctan2(inwards[1], inwards[0]) + np.pi / 2
+        rot = down(grip_yaw(a1, nearest_yaw(body_yaw(env, tr.trash_body_id), np.pi / 2, tangential)))
+        closing, approach = rot[:, 0], rot[:, 2]
+        sign = np.sign(np.dot(np.cross(closing, approach)[:2], inwards))  # the turn that tips the fingers inwards
+        return Rotation.from_rotvec(closing * sign * np.radians(15)).as_matrix() @ rot
+
     def robot1_plan():
         """Trash cube into the trash bin (picked again from where it lies if it missed), then wait 25 cm clear of
         the handover point (it would block robot0)."""
         for _ in range(2):
-            trash_rot = down(grip_yaw(a1, body_yaw(env, tr.trash_body_id), np.pi / 2))
-            yield from pick(env, a1, lambda: sim.data.body_xpos[tr.trash_body_id].copy(), trash_rot, carry)
+            yield from pick(env, a1, lambda: sim.data.body_xpos[tr.trash_body_id].copy(), trash_rot(), carry)
             yield from place(a1, bins["trash_bin"][:2], 0.90, carry)
             if tr.trash_in_trash_bin:
                 break

@@ -12,6 +12,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from conftest import load_script
 
 REPO = Path(__file__).resolve().parents[1]
@@ -250,6 +251,35 @@ def test_the_two_long_experts_solve_an_episode(task_name):
     assert env._check_success()
     assert len(ep["actions"]) <= 700 and len(ep["states"]) == len(ep["actions"])
     assert ep["dones"][-1] == 1 and sum(ep["dones"]) >= 1
+
+
+def test_transport_trash_grasp_tilts_towards_robot1_and_keeps_its_wrist_off_the_limit():
+    """robot1 reaches low and close to its own base for the trash cube. Its recorded command at the first close must
+    be tilted 15 degrees from straight down, the fingertips towards robot1's base, about a horizontal closing axis
+    that is normal to a pair of the cube's faces; and the observation's robot1_joint_pos must keep joint 6 short of
+    the Panda's documented 3.7525 rad limit from reset until robot1 has let go of the cube."""
+    ep, env = expert_episode("transport")
+    assert ep is not None
+    actions_abs = np.array(ep["actions_abs"])
+    grip1 = actions_abs[:, 13]
+    closes = np.flatnonzero((grip1[1:] > 0) & (grip1[:-1] < 0)) + 1
+    opens = np.flatnonzero((grip1[1:] < 0) & (grip1[:-1] > 0)) + 1
+    close, release = int(closes[0]), int(opens[0])
+    rot = Rotation.from_rotvec(actions_abs[close, 10:13]).as_matrix()
+    closing, approach = rot[:, 0], rot[:, 2]
+    assert np.degrees(np.arccos(-approach[2])) == pytest.approx(15.0, abs=0.01)
+    sim, tr = env.sim, env.transport
+    sim.set_state_from_flattened(ep["states"][close])
+    sim.forward()
+    base = sim.data.body_xpos[sim.model.body_name2id(env.robots[1].robot_model.root_body)]
+    inwards = (base - sim.data.body_xpos[tr.trash_body_id])[:2]
+    tip = approach[:2] / np.linalg.norm(approach[:2])
+    assert np.degrees(np.arccos(tip @ inwards / np.linalg.norm(inwards))) < 45.01  # towards the base
+    assert abs(closing[2]) < 1e-9
+    faces = sim.data.body_xmat[tr.trash_body_id].reshape(3, 3)[:2, :2].T  # the cube's x and y face normals
+    assert np.abs(faces @ closing[:2]).max() == pytest.approx(1.0, abs=1e-6)
+    wrist = np.array([o["robot1_joint_pos"][5] for o in ep["next_obs"][:release]])
+    assert wrist.max() < 3.7525 - 0.01, wrist.max()
 
 
 def test_transport_progress_reads_the_sub_tasks_of_a_real_episode():
