@@ -298,6 +298,14 @@ def grip_yaw(arm: Arm, closing_yaw: float, period: float = np.pi) -> float:
     return nearest_yaw(closing_yaw - np.pi / 2, period, arm.yaw0)
 
 
+def tip_towards(rot: np.ndarray, direction, degrees: float) -> np.ndarray:
+    """`rot` turned by `degrees` about its own closing axis (the grip site's x), the way that tips the fingertips
+    (its z axis) towards the horizontal world `direction` (xy)."""
+    closing, approach = rot[:, 0], rot[:, 2]
+    sign = np.sign(np.dot(np.cross(closing, approach)[:2], direction))
+    return Rotation.from_rotvec(closing * sign * np.radians(degrees)).as_matrix() @ rot
+
+
 def in_parallel(arms: List[Arm], *plans) -> Iterator[np.ndarray]:
     """Step several arms' plans together (one per arm, None = hold still) until all are done."""
     plans = [iter(p) if p is not None else iter(()) for p in plans] + [iter(())] * (len(arms) - len(plans))
@@ -395,13 +403,10 @@ def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
         for the rest of the episode (docs/robomimic_data.md). So the fingers close across the pair of faces nearest
         the direction tangential to the base, and the hand tilts 15 degrees about that closing axis, fingertips
         towards the base: the finger pads stay parallel to the faces, and the wrist stays off its limit."""
-        cube = sim.data.body_xpos[tr.trash_body_id]
-        inwards = (base1 - cube)[:2]
+        inwards = (base1 - sim.data.body_xpos[tr.trash_body_id])[:2]
         tangential = np.arctan2(inwards[1], inwards[0]) + np.pi / 2
         rot = down(grip_yaw(a1, nearest_yaw(body_yaw(env, tr.trash_body_id), np.pi / 2, tangential)))
-        closing, approach = rot[:, 0], rot[:, 2]
-        sign = np.sign(np.dot(np.cross(closing, approach)[:2], inwards))  # the turn that tips the fingers inwards
-        return Rotation.from_rotvec(closing * sign * np.radians(15)).as_matrix() @ rot
+        return tip_towards(rot, inwards, 15)
 
     def robot1_plan():
         """Trash cube into the trash bin (picked again from where it lies if it missed), then wait 25 cm clear of
@@ -422,14 +427,17 @@ def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     yield from in_parallel(arms, None, chain(a1.move(grasp1() + [0, 0, 0.06], rot1, OPEN, steps=25),
                                              checked_grasp(env, a1, 1, hammer, grasp1)))
     # 3. robot0 opens and rises out of the way; then robot1 lifts the hammer high while robot0 backs off. Held near
-    # one end it hangs from the fingers like a pendulum, its far end about 17 cm below the hand.
+    # one end, the hammer hangs from the fingers or stays nearly level, its head away from robot1. Level, the 23 cm
+    # hammer spans most of the 29 cm bin, and on the way down its head caught the far wall; so on the way over the bin
+    # robot1 turns its hand 45 degrees about the closing axis, fingertips towards its base, which dips the head.
     yield from in_parallel(arms, chain(a0.release(12), a0.move(a0.pos + [0, 0, 0.06], steps=10, pause=False)))
-    high = 1.30  # the hanging hammer's lowest point clears the bin walls
+    high = 1.30  # the hammer's lowest point clears the bin walls
     target = bins["target_bin"]
     offset = sim.data.body_xpos[pay] - a1.eef()[0]
+    head_down = tip_towards(a1.rot, (base1 - a1.pos)[:2], 45)
     yield from in_parallel(arms, a0.move(a0.pos + [0, -0.12, 0], steps=12),
                            chain(a1.move([a1.pos[0], a1.pos[1], high], steps=25),
-                                 a1.move([target[0] - offset[0], target[1] - offset[1], high], steps=35),
+                                 a1.move([target[0] - offset[0], target[1] - offset[1], high], head_down, steps=35),
                                  a1.settle(max_steps=15), a1.wait_still(pay)))
     # 4. robot1 re-centres the hammer over the bin from its measured position (closed loop, as for the square nut),
     # lowers it until its lowest point touches the bin floor, and lets go.
