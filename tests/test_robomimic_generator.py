@@ -1,5 +1,6 @@
 """scripts/generate_robomimic_demos.py end to end: two scripted Lift demos into a temporary file, the robomimic
 HDF5 structure, replay through --validate, reproducibility, and a clean error for a file with a missing key."""
+import contextlib
 import functools
 import json
 import os
@@ -241,6 +242,19 @@ def expert_episode(task_name: str):
     return g.rollout(env, task, g.PROFICIENT, np.random.default_rng(1)), env
 
 
+@contextlib.contextmanager
+def at_state(env, state):
+    """The (cached, shared) env put in a recorded state for reading, and put back in the state it was in."""
+    now = env.sim.get_state().flatten()
+    env.sim.set_state_from_flattened(state)
+    env.sim.forward()
+    try:
+        yield env.sim
+    finally:
+        env.sim.set_state_from_flattened(now)
+        env.sim.forward()
+
+
 @pytest.mark.parametrize("task_name", ["transport", "tool_hang"])
 def test_the_two_long_experts_solve_an_episode(task_name):
     """The transport and tool_hang experts, run once from the env's first initial state (seed 0), must end in the
@@ -268,17 +282,50 @@ def test_transport_trash_grasp_tilts_towards_robot1_and_keeps_its_wrist_off_the_
     rot = Rotation.from_rotvec(actions_abs[close, 10:13]).as_matrix()
     closing, approach = rot[:, 0], rot[:, 2]
     assert np.degrees(np.arccos(-approach[2])) == pytest.approx(15.0, abs=0.01)
-    sim, tr = env.sim, env.transport
-    sim.set_state_from_flattened(ep["states"][close])
-    sim.forward()
-    base = sim.data.body_xpos[sim.model.body_name2id(env.robots[1].robot_model.root_body)]
-    inwards = (base - sim.data.body_xpos[tr.trash_body_id])[:2]
+    tr = env.transport
+    with at_state(env, ep["states"][close]) as sim:
+        base = sim.data.body_xpos[sim.model.body_name2id(env.robots[1].robot_model.root_body)]
+        inwards = (base - sim.data.body_xpos[tr.trash_body_id])[:2]
+        faces = sim.data.body_xmat[tr.trash_body_id].reshape(3, 3)[:2, :2].T.copy()  # the cube's x and y face normals
     tip = approach[:2] / np.linalg.norm(approach[:2])
     assert np.degrees(np.arccos(tip @ inwards / np.linalg.norm(inwards))) < 45.01  # towards the base
     assert abs(closing[2]) < 1e-9
-    faces = sim.data.body_xmat[tr.trash_body_id].reshape(3, 3)[:2, :2].T  # the cube's x and y face normals
     assert np.abs(faces @ closing[:2]).max() == pytest.approx(1.0, abs=1e-6)
     wrist = np.array([o["robot1_joint_pos"][5] for o in ep["next_obs"][:release]])
+    assert wrist.max() < 3.7525 - 0.01, wrist.max()
+
+
+def test_transport_hammer_goes_down_head_first_and_is_let_go_at_the_floor():
+    """On the way over the target bin robot1 turns its hand 45 degrees about the closing axis, fingertips towards
+    its base, so the hammer's head dips and it does not lie level across the bin. At robot1's last opening of the
+    hand in the expert's real episode: the recorded command is 45 degrees from straight down, tipped towards robot1's
+    base; the hammer's head (its body's +z end) is more than 30 degrees below the handle; its lowest point is within
+    2 cm of the bin floor (the walls are 15 cm high); and robot1's wrist was never at its joint limit."""
+    ep, env = expert_episode("transport")
+    assert ep is not None
+    actions_abs = np.array(ep["actions_abs"])
+    grip1 = actions_abs[:, 13]
+    release = int(np.flatnonzero((grip1[1:] < 0) & (grip1[:-1] > 0))[-1]) + 1
+    rot = Rotation.from_rotvec(actions_abs[release, 10:13]).as_matrix()
+    assert np.degrees(np.arccos(-rot[2, 2])) == pytest.approx(45.0, abs=0.01)
+    assert abs(rot[2, 0]) < 1e-9  # turned about the horizontal closing axis
+    tr = env.transport
+    with at_state(env, ep["states"][release]) as sim:
+        base = sim.data.body_xpos[sim.model.body_name2id(env.robots[1].robot_model.root_body)]
+        to_base = (base - sim.data.site_xpos[env.robots[1].eef_site_id["right"]])[:2]
+        head = sim.data.body_xmat[tr.payload_body_id].reshape(3, 3)[:, 2].copy()
+        floor_geom = tr.target_bin_base_geom_ids[0]
+        floor = sim.data.geom_xpos[floor_geom][2] + sim.model.geom_size[floor_geom][2]
+        corners = []  # the corners of the hammer's collision boxes, computed here, not with the generator's code
+        signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+        for gid in np.flatnonzero((sim.model.geom_bodyid == tr.payload_body_id) & (sim.model.geom_contype > 0)):
+            if sim.model.geom_type[gid] == 6:
+                box = sim.data.geom_xmat[gid].reshape(3, 3)
+                corners += list(sim.data.geom_xpos[gid] + (signs * sim.model.geom_size[gid]) @ box.T)
+    assert rot[:2, 2] @ to_base > 0
+    assert np.degrees(np.arcsin(-head[2])) > 30, head
+    assert -0.015 < min(c[2] for c in corners) - floor < 0.02
+    wrist = np.array([o["robot1_joint_pos"][5] for o in ep["next_obs"]])
     assert wrist.max() < 3.7525 - 0.01, wrist.max()
 
 
