@@ -35,8 +35,8 @@ Expert status (measured on a shared 2-core machine; commands and times in docs/r
   * lift: 20/20 attempts succeeded (ph), 12/12 (mh).   * can: 10/10 (ph), 6/6 (mh).
   * square: 10/10 (ph), 6/6 (mh).
   * transport (two Pandas, lid off, trash to the trash bin, hammer handed over and lowered into the target bin),
-    capped at the 700 steps an evaluation episode gets: 16/16 (ph, seed 3), 200/202 (ph, seed 0), 24/25 (mh, seed 3),
-    200/211 (mh, seed 4).
+    capped at the 700 steps an evaluation episode gets: 200/201 (ph, seed 0) and 200/206 (mh, seed 4) since robot1's
+    two low reaches are tilted towards its base (before: 200/202 and 200/211).
   * tool_hang (frame stood up with a tilted wrist and pushed into the stand, tool swung onto the frame's hook),
     capped at 700 steps: 20/21 (ph, seed 1), 30/33 (ph, seed 2).
 
@@ -358,8 +358,8 @@ def expert_transport(env, arms: List[Arm]) -> Iterator[np.ndarray]:
     first moves the trash cube from the target bin to the trash bin and finally lowers the hammer into the target
     bin. The two arms work in parallel wherever the task allows it: robot0 takes the lid off, picks the hammer and
     brings it to the handover point while robot1 clears the trash; robot1 starts carrying the hammer away as soon as
-    robot0's fingers are open and clear. The proficient plan takes about 480 (449-541 measured) of the 700 steps an
-    evaluation episode is allowed (docs/robomimic_data.md has the measured lengths)."""
+    robot0's fingers are open and clear. The proficient plan takes about 490 (451-596 in the 200-demo ph file) of the
+    700 steps an evaluation episode is allowed (docs/robomimic_data.md has the measured lengths)."""
     a0, a1 = arms
     tr = env.transport
     sim = env.sim
