@@ -47,8 +47,9 @@ class Args:
     """override transport's Task.mh_noise (how much of its hand noise applies)"""
 
 
-# A wrist at its limit this long is stuck there (kept demos of the ph and mh files spend at most 26 steps at it:
-# benchmarks/transport_demo_margins.py), not passing through it while reaching low near the base.
+# A wrist at its limit this long is stuck there, not passing through it while reaching low near the base (kept demos
+# of the second revision's ph and mh files spent at most 26 steps at it, the third revision's none:
+# benchmarks/transport_demo_margins.py).
 STUCK = 100
 
 

@@ -592,7 +592,7 @@ class Task:
     extra_kwargs: Dict = field(default_factory=dict)
     # How much of an mh operator's extra slowness (speed - 1, the speed jitter) and hesitation (the chances of a
     # pause and of a regrasp) applies on this task, and how much of its hand noise; 1 for the short tasks.
-    # Transport's proficient plan already takes ~480 of the 700 steps an evaluation allows, and its mid-air handover
+    # Transport's proficient plan already takes ~490 of the 700 steps an evaluation allows, and its mid-air handover
     # has millimetres to spare, so its operators differ in pace and hesitation by a quarter as much, in noise by half.
     # (A fifth as much in pace was tried and kept no more demos on new states; docs/robomimic_data.md.)
     mh_pace: float = 1.0
