@@ -15,14 +15,13 @@ Actions: the paper's Table A1 gives DiffusionBC velocity control ("Vel") where D
 control ("Pos"). So by default this script learns FrankaKitchen's own joint-velocity action, as the datasets record
 it; `--action-space position` learns DiT1dLnet's absolute joint targets instead. Evaluation: 50 episodes of 280 steps
 in which all 7 kitchen tasks count; p_i is the fraction of episodes that complete at least i of them and the score
-is (p1 + p2 + p3 + p4) / 4.
+is (p1 + p2 + p3 + p4) / 4 (eval.json also gives Diffusion Policy's metric, the mean of tasks / 7).
 """
 
 # ---------------------------------------------------------------------------------------------------------- imports
 import contextlib
 import copy
 import datetime
-import hashlib
 import io
 import json
 import math
@@ -156,52 +155,6 @@ class Args:
 # Architecture flags: a checkpoint can only be resumed or evaluated by a network built from the same values.
 ARCH_KEYS = ("env_id", "action_space", "horizon", "obs_steps", "action_steps", "network", "embed_dim", "hidden_dim",
              "trans_dim", "n_heads", "n_layers", "diffusion_steps", "extra_sample_steps")
-# The CPU-sized run of this script, named when the full recipe starts on a CPU.
-CPU_RECIPE = "benchmarks/kitchen_cpu_recipe_dbc.sh"
-
-
-class UserError(Exception):
-    """A problem with the user's input: reported as one line, without a traceback."""
-
-
-def fail(message: str):
-    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank fails alike; rank 0 says why
-        print(f"error: {message}", file=sys.stderr)
-    else:  # torchrun stops every rank once one exits: the others wait, so rank 0 gets to print before it is stopped
-        time.sleep(10)
-    raise SystemExit(2)
-
-
-def check_args(args: Args):
-    """Reject flag combinations that cannot work, before any work starts."""
-    if args.env_id not in ENV_IDS:
-        raise UserError(f"--env-id {args.env_id} is not supported by this file; use one of {', '.join(ENV_IDS)}")
-    if args.max_episode_steps < 1:
-        raise UserError("--max-episode-steps must be at least 1")
-    if args.obs_steps < 1 or args.action_steps < 1 or args.horizon < 1:
-        raise UserError("--horizon, --obs-steps and --action-steps must all be at least 1")
-    if args.action_steps > args.horizon:
-        raise UserError(f"--action-steps {args.action_steps} is more than the --horizon {args.horizon} predicted "
-                        f"actions; lower it or raise --horizon")
-    if args.network == "transformer" and args.trans_dim % args.n_heads != 0:
-        raise UserError(f"--trans-dim {args.trans_dim} is not divisible by --n-heads {args.n_heads}")
-    if min(args.embed_dim, args.hidden_dim, args.trans_dim, args.n_layers) < 1:
-        raise UserError("--embed-dim, --hidden-dim, --trans-dim and --n-layers must be at least 1")
-    if args.extra_sample_steps < 0:
-        raise UserError("--extra-sample-steps must be 0 or more")
-    if args.diffusion_steps < 1:
-        raise UserError("--diffusion-steps must be at least 1")
-    if args.batch_size < 1 or args.total_steps < 1 or args.eval_every < 1:
-        raise UserError("--batch-size, --total-steps and --eval-every must be at least 1")
-    if args.eval_episodes < 1 or args.num_envs < 1:
-        raise UserError("--eval-episodes and --num-envs must be at least 1")
-    if args.eval_only and args.checkpoint is None:
-        raise UserError("--eval-only needs --checkpoint PATH")
-    if args.eval_only and args.resume is not None:
-        raise UserError("--eval-only and --resume exclude each other; pass --checkpoint PATH with --eval-only")
-    for flag, path in (("--checkpoint", args.checkpoint), ("--resume", args.resume)):
-        if path is not None and not os.path.isfile(path):
-            raise UserError(f"{flag} {path} does not exist")
 
 
 # ------------------------------------------------------------------------------------------------------ environment
@@ -276,17 +229,16 @@ def env_worker(pipe, env_args: dict, max_episode_steps: int, render: bool):
         try:
             if command == "reset":
                 seed, record = value
+                if env is None and render:
+                    try:  # the first env with video: check that an offscreen renderer works
+                        env = make_env(env_args, max_episode_steps, render=True)
+                        env.reset(seed=seed)
+                        env.render()
+                    except Exception as exc:  # no EGL/OSMesa: go on without video
+                        render, env = False, None
+                        reply["render_error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
                 if env is None:
-                    if render:
-                        try:
-                            env = make_env(env_args, max_episode_steps, render=True)
-                            env.reset(seed=seed)
-                            env.render()
-                        except Exception as exc:  # no EGL/OSMesa: go on without video
-                            render, env = False, None
-                            reply["render_error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
-                    if env is None:
-                        env = make_env(env_args, max_episode_steps)
+                    env = make_env(env_args, max_episode_steps)
                 obs, info = env.reset(seed=seed)  # the seed draws the episode's observation noise
             else:
                 action, record = value
@@ -304,23 +256,12 @@ def env_worker(pipe, env_args: dict, max_episode_steps: int, render: bool):
 class KitchenVectorEnv:
     """`num_envs` kitchen envs, each in its own subprocess (MuJoCo steps in parallel), stepped through pipes.
 
-    Only the envs named in a call are stepped, so finished episodes cost nothing. A worker that dies is restarted
-    and its episode reported as an error. Each worker holds about 0.3 GB (FrankaKitchen-v1, measured), so the envs
-    warn once when the machine has less memory available than they need.
+    Only the envs named in a call are stepped, so finished episodes cost nothing. A worker that dies (each holds
+    about 0.3 GB) or hangs is restarted and its episode reported as an error.
     """
-    GB_PER_ENV = 0.3
     REPLY_TIMEOUT_S = 300  # far above a step (ms) or a reset that builds the env (seconds): the worker has hung
 
     def __init__(self, num_envs: int, env_args: dict, max_episode_steps: int, num_render: int = 0):
-        try:  # Linux; elsewhere no warning
-            with open("/proc/meminfo") as f:
-                available = next(int(line.split()[1]) for line in f if line.startswith("MemAvailable")) / 2 ** 20
-        except (OSError, StopIteration, ValueError):
-            available = None
-        if available is not None and num_envs * self.GB_PER_ENV > available:
-            tqdm.write(f"warning: {num_envs} kitchen env processes need about {num_envs * self.GB_PER_ENV:.0f} GB "
-                       f"and {available:.1f} GB is available; if env processes get killed (each kill fails its "
-                       f"episode), lower --num-envs")
         # forkserver: workers fork from a clean server process, not from this one with its torch and logging threads
         self.context = mp.get_context("forkserver")
         self.env_args, self.max_episode_steps, self.num_render = env_args, max_episode_steps, num_render
@@ -391,14 +332,10 @@ def data_roots() -> list:
     return roots
 
 
-def minari_root() -> Path:
-    """Minari's own datasets folder: $MINARI_DATASETS_PATH, else ~/.minari/datasets."""
-    return Path(os.environ.get("MINARI_DATASETS_PATH") or Path.home() / ".minari" / "datasets")
-
-
 def locate_dataset(args: Args) -> str:
-    """--dataset-path, then the generated set in data/minari/ and ../shared/data/minari/, then Minari's datasets
-    folder (the official D4RL/kitchen/<name>-v2 first, then a generated one); the main_data.hdf5 found."""
+    """--dataset-path, then the official D4RL/kitchen/<name>-v2 in Minari's datasets folder, then the generated set
+    in data/minari/, ../shared/data/minari/ and Minari's folder: an official set wins over a generated one. Returns
+    the main_data.hdf5 found (main prints its path, and eval.json keeps it)."""
     name = args.env_id.split("-", 1)[1]
     if args.dataset_path is not None:
         path = Path(args.dataset_path)
@@ -407,9 +344,10 @@ def locate_dataset(args: Args) -> str:
                 return str(candidate)
         raise UserError(f"--dataset-path {args.dataset_path} is neither a main_data.hdf5 nor a Minari dataset folder "
                         f"holding data/main_data.hdf5")
+    minari = Path(os.environ.get("MINARI_DATASETS_PATH") or Path.home() / ".minari" / "datasets")  # Minari's own
     generated = f"dit1dlnet/kitchen-{name}-v0/data/main_data.hdf5"
-    candidates = [root / "minari" / generated for root in data_roots()]
-    candidates += [minari_root() / f"D4RL/kitchen/{name}-v2/data/main_data.hdf5", minari_root() / generated]
+    candidates = [minari / f"D4RL/kitchen/{name}-v2/data/main_data.hdf5"]
+    candidates += [root / "minari" / generated for root in data_roots()] + [minari / generated]
     for candidate in candidates:
         if candidate.is_file():
             return str(candidate)
@@ -473,29 +411,11 @@ def load_minari_hdf5(path: str, action_space: str = "position") -> dict:
 
 
 def dataset_identity(path: str) -> dict:
-    """Which data a run learned from, recorded in its checkpoint and eval.json so that a reported number can be
-    traced to one dataset: the absolute path and the SHA-256 of the bytes (for a folder, such as Push-T's zarr
-    store, of every file's relative path and bytes, in sorted order)."""
+    """Which data a run learned from, kept in its checkpoint and eval.json: the absolute path and the size in bytes
+    (of every file, for a folder such as the zarr store). benchmarks/dataset_hash.py hashes the content."""
     root = Path(path)
-    files = sorted(p for p in root.rglob("*") if p.is_file()) if root.is_dir() else [root]
-    digest = hashlib.sha256()
-    for file in files:
-        if root.is_dir():
-            digest.update(file.relative_to(root).as_posix().encode() + b"\0")
-        with open(file, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                digest.update(block)
-    return {"path": str(root.resolve()), "sha256": digest.hexdigest()}
-
-
-def content_digest(arrays) -> str:
-    """SHA-256 of the arrays a run learned from: each one's dtype, shape and bytes, in order. Unlike the file's hash
-    it follows the demos, not the file: two writes of the same demos hash the same (an HDF5 file stores its creation
-    times), while another selection of episodes or observation keys hashes differently."""
-    digest = hashlib.sha256()
-    for a in map(np.ascontiguousarray, arrays):
-        digest.update(f"{a.dtype.str} {a.shape}\0".encode() + a.tobytes())
-    return digest.hexdigest()
+    files = [p for p in root.rglob("*") if p.is_file()] if root.is_dir() else [root]
+    return {"path": str(root.resolve()), "bytes": sum(f.stat().st_size for f in files)}
 
 
 def load_dataset(args) -> dict:
@@ -689,13 +609,9 @@ class DDPM:
         ab = self.alpha_bars[k].view(-1, *([1] * (x0.dim() - 1)))
         return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
 
-    def loss(self, model, x0, obs, generator, part: slice = slice(None)):
-        """Eq. (4): MSE between the sampled noise and the network's prediction, at a uniformly drawn step. Noise and
-        steps are drawn for the whole batch and only `part` of it (a rank's slice under torchrun) is predicted, so
-        that N ranks draw what one process draws. The loss is float32 also when the network runs in bf16."""
-        noise = torch.randn(x0.shape, generator=generator, device=x0.device)
-        k = torch.randint(0, self.num_steps, (x0.shape[0],), generator=generator, device=x0.device)
-        x0, obs, noise, k = x0[part], obs[part], noise[part], k[part]
+    def loss(self, model, x0: torch.Tensor, obs: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Eq. (4): MSE between the noise eps ~ N(0, I) and the network's prediction from x_k, at steps k drawn
+        uniformly from 0 .. K-1 (the caller draws both). The loss is float32 also when the network runs in bf16."""
         return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs).float(), noise)
 
     def step(self, eps: torch.Tensor, k: int, x_k: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
@@ -744,18 +660,20 @@ def take_replies(replies: dict, seeds: list, obs: np.ndarray, done: np.ndarray, 
         tasks[i] = reply["tasks"]
         if reply["frame"] is not None and i in frames:
             frames[i].append(reply["frame"])
-        if len(tasks[i]) == len(ALL_TASKS):
+        if len(set(tasks[i])) == len(ALL_TASKS):
             done[i] = True
             ended += 1
     return ended
 
 
 def task_metrics(tasks: list) -> dict:
-    """Per-episode completed task lists -> p_i, the fraction of episodes that completed at least i tasks (i = 1..7),
-    and the paper's score (p1 + p2 + p3 + p4) / 4."""
-    counts = np.array([len(t) for t in tasks])
+    """Per-episode completed task lists -> p_i, the fraction of episodes that completed at least i distinct tasks
+    (i = 1..7), the paper's score (p1 + p2 + p3 + p4) / 4, and Diffusion Policy's metric (kitchen_lowdim_runner),
+    the mean over episodes of the distinct tasks completed / 7."""
+    counts = np.array([len(set(t)) for t in tasks])
     p = {f"p{i}": float(np.mean(counts >= i)) for i in range(1, len(ALL_TASKS) + 1)}
-    return {**p, "score": (p["p1"] + p["p2"] + p["p3"] + p["p4"]) / 4}
+    return {**p, "score": (p["p1"] + p["p2"] + p["p3"] + p["p4"]) / 4,
+            "tasks_over_7": float(np.mean(counts / len(ALL_TASKS)))}
 
 
 @torch.no_grad()
@@ -779,18 +697,17 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
     counts (as D4RL and Diffusion Policy count them). A simulator error ends its episode with the tasks it had, is
     logged with its seed, and the evaluation goes on. Returns per-episode seeds, completed tasks (in order), scores
     (min(tasks, 4) / 4, whose mean is the paper's score), successes (4 or more tasks) and final observations,
-    p1..p7, the score and the success rate p4, the errors by seed, plus the mean inference time per batched chunk
-    and per batch-1 chunk.
+    p1..p7, the score, Diffusion Policy's tasks / 7 and the success rate p4, the errors by seed, plus the median
+    inference time per batched chunk and per batch-1 chunk.
     """
     model.eval()
     generator = torch.Generator(device=device).manual_seed(args.eval_seed)  # eval never touches the training RNG
     num_envs = min(args.num_envs, args.eval_episodes)
     seeds = [args.eval_seed + i for i in range(args.eval_episodes)]
-    max_steps = args.max_episode_steps
     action_dim = normalizer["action"].scale.numel()
     episode_tasks, chunk_ms, errors, final_obs = [], [], {}, []
     num_render = min(num_envs, args.video_episodes) if video_dir else 0
-    envs = KitchenVectorEnv(num_envs, env_args, max_steps, num_render)
+    envs = KitchenVectorEnv(num_envs, env_args, args.max_episode_steps, num_render)
     bar = tqdm(total=args.eval_episodes, desc=desc, leave=False)
     for first in range(0, args.eval_episodes, num_envs):
         round_seeds = seeds[first:first + num_envs]
@@ -803,7 +720,7 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
         bar.update(take_replies(replies, round_seeds, obs, done, tasks, frames, errors))
         history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (n, To, Do)
         t = 0
-        while t < max_steps and not done.all():
+        while t < args.max_episode_steps and not done.all():
             live = np.flatnonzero(~done)  # only the unfinished episodes are planned and stepped
             start = time.perf_counter()
             obs_t = normalizer["obs"].normalize(torch.as_tensor(history[live], device=device))
@@ -823,7 +740,7 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
                 bar.update(take_replies(replies, round_seeds, obs, done, tasks, frames, errors))
                 history = np.concatenate([history[:, 1:], obs[:, None]], axis=1)
                 t += 1
-                if t >= max_steps or done.all():
+                if t >= args.max_episode_steps or done.all():
                     break
         bar.update(int((~done).sum()))  # the episodes that ran out of steps
         final_obs.extend(history[:, -1].tolist())
@@ -849,10 +766,11 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
         single_ms.append((time.perf_counter() - start) * 1000)
     model.train()
     metrics = task_metrics(episode_tasks)
-    return {"seeds": seeds, "tasks": episode_tasks, "scores": [min(len(t), 4) / 4 for t in episode_tasks],
-            "successes": [len(t) >= 4 for t in episode_tasks], "errors": errors, "final_obs": final_obs, **metrics,
+    counts = [len(set(t)) for t in episode_tasks]
+    return {"seeds": seeds, "tasks": episode_tasks, "scores": [min(n, 4) / 4 for n in counts],
+            "successes": [n >= 4 for n in counts], "errors": errors, "final_obs": final_obs, **metrics,
             "success_rate": metrics["p4"],
-            "inference_ms_batch": float(np.median(chunk_ms)) if chunk_ms else float("nan"),
+            "inference_ms_batch": float(np.median(chunk_ms)),
             "inference_ms_batch1": float(np.median(single_ms[1:]))}
 
 
@@ -861,6 +779,67 @@ def summarize(history: list) -> dict:
     last, window = history[-1], history[-10:]
     return {"last_step": last["step"], "last_score": last["score"], "last_success_rate": last["success_rate"],
             "max_score": max(e["score"] for e in window), "max_success_rate": max(e["success_rate"] for e in window)}
+
+
+def log_evaluation(writer, result: dict, step: int):
+    """An evaluation's metrics in TensorBoard, under eval/: the paper's score, p4 as the success rate, each p_i and
+    Diffusion Policy's tasks / 7."""
+    for key in ("score", "success_rate", "tasks_over_7", *(f"p{i}" for i in range(1, len(ALL_TASKS) + 1))):
+        writer.add_scalar(f"eval/{key}", result[key], step)
+
+
+# ------------------------------------------------------------------------ infrastructure: errors, checkpoints, torchrun
+class UserError(Exception):
+    """A problem with the user's input: reported as one line, without a traceback."""
+
+
+def fail(message: str):
+    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank fails alike; rank 0 says why
+        print(f"error: {message}", file=sys.stderr)
+    else:  # torchrun stops every rank once one exits: the others wait, so rank 0 gets to print before it is stopped
+        time.sleep(10)
+    raise SystemExit(2)
+
+
+def check_args(args: Args):
+    """Reject flag combinations that cannot work, before any work starts."""
+    problems = [
+        (args.env_id not in ENV_IDS,
+         f"--env-id {args.env_id} is not supported by this file; use one of {', '.join(ENV_IDS)}"),
+        (min(args.obs_steps, args.action_steps, args.horizon) < 1,
+         "--horizon, --obs-steps and --action-steps must all be at least 1"),
+        (args.action_steps > args.horizon,
+         f"--action-steps {args.action_steps} is more than the --horizon {args.horizon} predicted actions; lower it "
+         f"or raise --horizon"),
+        (args.network == "transformer" and args.trans_dim % args.n_heads != 0,
+         f"--trans-dim {args.trans_dim} is not divisible by --n-heads {args.n_heads}"),
+        (min(args.embed_dim, args.hidden_dim, args.trans_dim, args.n_layers) < 1,
+         "--embed-dim, --hidden-dim, --trans-dim and --n-layers must be at least 1"),
+        (args.extra_sample_steps < 0, "--extra-sample-steps must be 0 or more"),
+        (min(args.diffusion_steps, args.batch_size, args.total_steps, args.eval_every, args.eval_episodes,
+             args.num_envs, args.max_episode_steps) < 1,
+         "--diffusion-steps, --batch-size, --total-steps, --eval-every, --eval-episodes, --num-envs and "
+         "--max-episode-steps must be >= 1"),
+    ]
+    for bad, message in problems:
+        if bad:
+            raise UserError(message)
+
+
+def check_run_args(args, world_size: int):
+    """The flags of checkpoints and torchrun, the same in every script."""
+    if args.eval_only and args.checkpoint is None:
+        raise UserError("--eval-only needs --checkpoint PATH")
+    if args.eval_only and args.resume is not None:
+        raise UserError("--eval-only and --resume exclude each other; pass --checkpoint PATH with --eval-only")
+    for flag, path in (("--checkpoint", args.checkpoint), ("--resume", args.resume)):
+        if path is not None and not os.path.isfile(path):
+            raise UserError(f"{flag} {path} does not exist")
+    if args.batch_size % world_size != 0:
+        raise UserError(f"--batch-size {args.batch_size} does not split into {world_size} equal slices, one per "
+                        f"torchrun process; use a multiple of {world_size}")
+    if args.eval_only and world_size > 1:
+        raise UserError("--eval-only runs in one process: start it with python, not torchrun")
 
 
 def write_json(path: str, payload):
@@ -887,53 +866,47 @@ def load_checkpoint(path: str) -> dict:
     if missing:
         raise UserError(f"{path} is not a checkpoint of this script (missing {', '.join(missing)})")
     script = os.path.basename(__file__)
-    saved_by = ckpt.get("script")  # checkpoints of older versions do not say; their architecture keys do
-    if saved_by not in (None, script) or not all(key in ckpt["args"] for key in ARCH_KEYS):
-        raise UserError(f"{path} was written by {saved_by or 'another script'}, not {script}; evaluate or resume it "
-                        f"with the script that trained it")
+    if ckpt.get("script", script) != script or not all(key in ckpt["args"] for key in ARCH_KEYS):
+        raise UserError(f"{path} was written by {ckpt.get('script') or 'another script'}, not {script}; evaluate or "
+                        f"resume it with the script that trained it")
     return ckpt
 
 
-def check_same_architecture(args: Args, ckpt: dict, path: str):
+def check_resumable(args: Args, ckpt: dict, path: str):
+    """A checkpoint resumes with the architecture flags it was trained with, on the device type it was saved on."""
     saved = ckpt["args"]
     diffs = [f"--{k.replace('_', '-')} {saved.get(k)} (you passed {getattr(args, k)})"
              for k in ARCH_KEYS if saved.get(k) != getattr(args, k)]
     if diffs:
         raise UserError(f"{path} was trained with a different architecture: {'; '.join(diffs)}; "
                         f"pass the original run's flags with --resume")
+    saved_on, here = ckpt["rng"]["generator_device"], "cuda" if torch.cuda.is_available() and args.cuda else "cpu"
+    if saved_on != here:  # a random generator's state belongs to its device type
+        raise UserError(f"{path} was saved on {saved_on}; resume it on {saved_on} too")
 
 
-# ------------------------------------------------------------------------------------------ distributed training
 # `torchrun --nproc-per-node N <script>.py ...` trains with DistributedDataParallel: every rank draws the same global
 # batch (window indices, noise, diffusion steps) from the same seeded generator and trains on its own slice, so the
 # averaged gradient is the full batch's and N ranks train as one process would, up to float rounding. Rank 0 alone
 # evaluates and writes logs, eval.json, videos and checkpoints while the others wait.
-def world_size_of() -> int:
-    """The number of processes torchrun started (1 for a plain `python` run)."""
-    return int(os.environ.get("WORLD_SIZE", "1"))
-
-
-def init_distributed(args) -> tuple:
-    """(rank, world size, device). Under torchrun this joins the process group, NCCL on GPUs (one per rank) and gloo
-    on CPUs; a plain run initializes nothing."""
-    world_size = world_size_of()
+def init_distributed(args, world_size: int) -> tuple:
+    """(rank, device). Under torchrun this joins the process group, NCCL on GPUs (one per rank) and gloo on CPUs."""
     cuda = torch.cuda.is_available() and args.cuda
     if world_size == 1:
-        return 0, 1, torch.device("cuda" if cuda else "cpu")
+        return 0, torch.device("cuda" if cuda else "cpu")
     device = torch.device("cuda", int(os.environ["LOCAL_RANK"])) if cuda else torch.device("cpu")
     if cuda:
         torch.cuda.set_device(device)
     # the other ranks wait while rank 0 evaluates: allow that far longer than the default timeout
     dist.init_process_group("nccl" if cuda else "gloo", timeout=datetime.timedelta(hours=2))
-    return dist.get_rank(), world_size, device
+    return dist.get_rank(), device
 
 
 def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
     """The mean of a scalar over the ranks (the value itself in a plain run)."""
-    if world_size == 1:
-        return value.detach()
     total = value.detach().clone()
-    dist.all_reduce(total)
+    if world_size > 1:
+        dist.all_reduce(total)
     return total / world_size
 
 
@@ -957,24 +930,18 @@ class NoWriter:
 # ------------------------------------------------------------------------------------------------------------- main
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))  # the processes torchrun started (1 for a plain python run)
     try:
         check_args(args)
-        if args.batch_size % world_size_of() != 0:
-            raise UserError(f"--batch-size {args.batch_size} does not split into {world_size_of()} equal slices, one "
-                            f"per torchrun process; use a multiple of {world_size_of()}")
-        if args.eval_only and world_size_of() > 1:
-            raise UserError("--eval-only runs in one process: start it with python, not torchrun")
-        ckpt = None
-        if args.eval_only:
-            ckpt = load_checkpoint(args.checkpoint)
-            for key in ARCH_KEYS:  # the network comes from the checkpoint, the evaluation settings from the flags
+        check_run_args(args, world_size)
+        ckpt = load_checkpoint(args.checkpoint if args.eval_only else args.resume) if args.eval_only or args.resume \
+            else None
+        if args.eval_only:  # the network comes from the checkpoint, the evaluation settings from the flags
+            for key in ARCH_KEYS:
                 setattr(args, key, ckpt["args"][key])
-        elif args.resume is not None:
-            ckpt = load_checkpoint(args.resume)
-            check_same_architecture(args, ckpt, args.resume)
-        data = None
-        if not args.eval_only:
-            data = load_dataset(args)
+        elif ckpt is not None:
+            check_resumable(args, ckpt, args.resume)
+        data = None if args.eval_only else load_dataset(args)
     except UserError as exc:
         fail(str(exc))
 
@@ -984,15 +951,16 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.num_threads > 0:
         torch.set_num_threads(args.num_threads)
-    rank, world_size, device = init_distributed(args)
+    rank, device = init_distributed(args, world_size)
     main = rank == 0  # only rank 0 prints, evaluates and writes
-    part = slice(rank * args.batch_size // world_size, (rank + 1) * args.batch_size // world_size)  # its slice
 
-    if not args.eval_only:
-        # Data: the whole low-dim dataset lives on the device; batches are gathered by index. This comes before
-        # anything is written, so that resuming on other data stops here.
+    # Data: the whole low-dim dataset lives on the device, normalized; batches are gathered by window index.
+    if args.eval_only:
+        normalizer = {k: Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
+        dataset = ckpt.get("dataset")  # what the checkpoint was trained on
+    else:
         episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
-        windows = training_windows(data["episode_ends"], episodes, args)
+        windows = training_windows(data["episode_ends"], episodes, args)  # (W, H) frame indices
         obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
         action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
         used_frames = torch.as_tensor(np.unique(windows), device=device)
@@ -1000,40 +968,37 @@ if __name__ == "__main__":
                       "action": Normalizer.fit(action_all[used_frames]).to(device)}
         obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
         windows = torch.as_tensor(windows, device=device)
-        for key, value in (ckpt["normalizer"].items() if ckpt is not None else ()):
-            if not (torch.equal(value["low"], normalizer[key].low.cpu())
-                    and torch.equal(value["high"], normalizer[key].high.cpu())):
+        for key, saved in (ckpt["normalizer"].items() if ckpt is not None else ()):  # before anything is written
+            if not (torch.equal(saved["low"], normalizer[key].low.cpu())
+                    and torch.equal(saved["high"], normalizer[key].high.cpu())):
                 fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
                      f"the dataset and --max-train-episodes of the original run")
-        dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows),
-                   "content_sha256": content_digest([data["obs"], data["action"], data["episode_ends"], episodes])}
+        dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows)}
         if main:
-            print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
-    else:  # what the checkpoint was trained on (None for a checkpoint saved before this was recorded)
-        dataset = ckpt.get("dataset")
+            print(f"dataset: {dataset['path']}: {len(episodes)} episodes, {len(used_frames)} frames, "
+                  f"{len(windows)} windows")
 
-    if ckpt is not None and args.resume is not None:
+    if args.resume is not None:
         run_name = ckpt["args"]["run_name"]  # a resumed run continues in its own folder
     else:
-        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        if args.eval_only:
-            run_name += "__eval"
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}" + ("__eval" * args.eval_only)
     run_dir = os.path.join("runs", run_name)
     if main:
-        if (ckpt is None or args.eval_only) and os.path.exists(run_dir):
+        if args.resume is None and os.path.exists(run_dir):
             fail(f"{run_dir} already exists; wait a second and start again")
         os.makedirs(run_dir, exist_ok=True)
+    eval_path = os.path.join(run_dir, "eval.json")
+    video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
 
     obs_dim, action_dim = dims_of(data, ckpt)
     env_args = ckpt["env_args"] if args.eval_only else data["env_args"]  # the evaluation env is built from these
     model = build_model(args, obs_dim, action_dim).to(device)
-    ema = copy.deepcopy(model).requires_grad_(False)
+    ema = copy.deepcopy(model).requires_grad_(False)  # the evaluated weights
     n_params = sum(p.numel() for p in model.parameters())
+    diffusion = DDPM(args.diffusion_steps, device)
     if main:
         print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
               f"action {action_dim}, horizon {args.horizon})" + (f", {world_size} ranks" if world_size > 1 else ""))
-    diffusion = DDPM(args.diffusion_steps, device)
-
     if args.track and main:
         import wandb
 
@@ -1043,18 +1008,14 @@ if __name__ == "__main__":
     writer.add_text("hyperparameters",
                     "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{k}|{v}|" for k, v in vars(args).items()])))
     writer.add_scalar("charts/num_parameters", n_params, 0)
-    eval_path = os.path.join(run_dir, "eval.json")
-    video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
 
     if args.eval_only:
-        normalizer = {k: Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
         ema.load_state_dict(ckpt["ema"])
         eval_start = time.time()
         result = evaluate(ema, normalizer, diffusion, env_args, args, device, video_dir)
         result.update(step=ckpt["step"], checkpoint=args.checkpoint, eval_seconds=round(time.time() - eval_start, 1))
         write_json(eval_path, {"dataset": dataset, "evaluations": [result], "summary": summarize([result])})
-        writer.add_scalar("eval/score", result["score"], ckpt["step"])
-        writer.add_scalar("eval/success_rate", result["success_rate"], ckpt["step"])
+        log_evaluation(writer, result, ckpt["step"])
         writer.close()
         print(f"eval-only step={ckpt['step']} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
               f"({args.eval_episodes} episodes from seed {args.eval_seed}, {result['eval_seconds']:.1f} s, "
@@ -1072,76 +1033,24 @@ if __name__ == "__main__":
     lr_scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
     generator = torch.Generator(device=device).manual_seed(args.seed)  # batches, noise and steps all draw from this
 
-    step, history = 0, []
-    if ckpt is not None:
-        try:
-            model.load_state_dict(ckpt["model"])
-            ema.load_state_dict(ckpt["ema"])
-        except RuntimeError as exc:
-            fail(f"{args.resume} does not fit this network ({str(exc).splitlines()[0]})")
+    step, history, train_seconds = 0, [], 0.0  # training time excludes evaluations and accumulates across resumes
+    if ckpt is not None:  # resume: every state the uninterrupted run would hold at this step
+        model.load_state_dict(ckpt["model"])
+        ema.load_state_dict(ckpt["ema"])
         optimizer.load_state_dict(ckpt["optimizer"])
         lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
-        step = ckpt["step"]
-        saved_device = ckpt["rng"].get("generator_device", "cpu")
-        if saved_device == device.type:
-            generator.set_state(ckpt["rng"]["generator"])
-        else:  # a CUDA generator's state does not fit a CPU generator, nor the other way round: reseed it, by step
-            generator.manual_seed(args.seed + step)
-            tqdm.write(f"warning: {args.resume} was saved on {saved_device}, this run is on {device.type}: the batch "
-                       f"sampler is reseeded, so batches from step {step} on differ from an uninterrupted run")
+        generator.set_state(ckpt["rng"]["generator"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         np.random.set_state(ckpt["rng"]["numpy"])
         random.setstate(ckpt["rng"]["python"])
+        step, train_seconds = ckpt["step"], ckpt["train_seconds"]
         if os.path.exists(eval_path):
             with open(eval_path) as f:
                 history = [e for e in json.load(f)["evaluations"] if e["step"] <= step]
         if main:
             print(f"resumed {args.resume} at step {step}")
-
-    def checkpoint_payload():
-        return {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
-                "lr_scheduler": lr_scheduler.state_dict(), "step": step,
-                "rng": {"generator": generator.get_state(), "generator_device": device.type,
-                        "torch": torch.get_rng_state(),
-                        "numpy": np.random.get_state(), "python": random.getstate()},
-                "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
-                "script": os.path.basename(__file__),
-                "args": {**asdict(args), "run_name": run_name}, "env_args": env_args, "num_parameters": n_params,
-                "train_seconds": train_seconds, "dataset": dataset}
-
-    saved_step = ckpt["step"] if ckpt is not None else None
-
-    def kept_checkpoint():
-        if saved_step is None:
-            return "no checkpoint was saved" + ("" if args.save_model else "; --save-model keeps one")
-        return f"the last good checkpoint, step {saved_step}, is kept in {run_dir}/checkpoint.pt"
-
-    # Training time excludes evaluations; it accumulates across resumes.
-    train_seconds = ckpt.get("train_seconds", 0.0) if ckpt is not None else 0.0
-
-    def run_evaluation():
-        global saved_step, train_seconds, segment_start, segment_step
-        train_seconds += time.time() - segment_start
-        eval_start = time.time()
-        result = evaluate(ema, normalizer, diffusion, env_args, args, device,
-                          video_dir and os.path.join(video_dir, str(step)), desc=f"eval @ {step}")
-        result.update(step=step, train_seconds=round(train_seconds, 3), eval_seconds=round(time.time() - eval_start, 3))
-        history.append(result)
-        write_json(eval_path, {"dataset": dataset, "evaluations": history, "summary": summarize(history)})
-        writer.add_scalar("eval/score", result["score"], step)
-        writer.add_scalar("eval/success_rate", result["success_rate"], step)
-        writer.add_scalar("perf/inference_ms_per_chunk_batch1", result["inference_ms_batch1"], step)
-        writer.add_scalar(f"perf/inference_ms_per_chunk_batch{min(args.num_envs, args.eval_episodes)}",
-                          result["inference_ms_batch"], step)
-        tqdm.write(f"step={step} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
-                   f"inference={result['inference_ms_batch1']:.1f} ms/chunk")
-        if args.save_model:
-            path = os.path.join(run_dir, "checkpoint.pt")
-            save_checkpoint(path, checkpoint_payload())
-            saved_step = step
-            if args.keep_checkpoints:
-                shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
-        segment_start, segment_step = time.time(), step
+    kept = (f"the last good checkpoint, step {step}, is kept in {run_dir}/checkpoint.pt" if ckpt is not None else
+            "no checkpoint was saved" + ("" if args.save_model else "; --save-model keeps one"))
 
     model.train()
     train_model = model  # what the loss runs: the network, wrapped for DDP and compiled when asked
@@ -1151,54 +1060,80 @@ if __name__ == "__main__":
         train_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     if args.compile:
         train_model = torch.compile(train_model, backend=args.compile_backend)
+    part = slice(rank * args.batch_size // world_size, (rank + 1) * args.batch_size // world_size)  # this rank's
     segment_start, segment_step = time.time(), step  # steps/s is measured between evaluations
-    # the first minute on a CPU: after 3 steps, say what a long run is in for
-    note_step = step + 3 if device.type == "cpu" and args.total_steps - step >= 100_000 else None
-    first_time, first_step = time.time(), step
     bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True, disable=not main)
     while step < args.total_steps:
-        batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
-        obs, actions = window_tensors(batch, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
+        # 1. A batch of windows, with its noise and diffusion steps, drawn for the whole batch on every rank.
+        frames = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
+        obs, actions = window_tensors(frames, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
+        noise = torch.randn(actions.shape, generator=generator, device=device)  # (B, H, Da)
+        k = torch.randint(0, args.diffusion_steps, (args.batch_size,), generator=generator, device=device)  # (B,)
+        # 2. The denoising loss of this rank's slice, and its gradient step.
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
-            loss = diffusion.loss(train_model, actions, obs, generator, part)
+            loss = diffusion.loss(train_model, actions[part], obs[part], noise[part], k[part])
         mean_loss = global_mean(loss, world_size)  # the whole batch's loss, the same on every rank
         if not torch.isfinite(mean_loss):
             bar.close()
             fail(f"the loss became {mean_loss.item()} at step {step + 1}; lower --learning-rate or check the data "
-                 f"({kept_checkpoint()})")
+                 f"({kept})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         lr_scheduler.step()
         step += 1
+        bar.update(1)
+        # 3. The EMA of the weights, which is what gets evaluated.
         decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy
         with torch.no_grad():
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1 - decay)
             for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. BatchNorm statistics: copied, not averaged
                 b_ema.copy_(b)
-        bar.update(1)
-        if step == note_step and main:
-            seconds = (time.time() - first_time) / (step - first_step)
-            print(f"note: no GPU in use: one training step takes {seconds:.3g} s here, so "
-                  f"{args.total_steps - first_step:,} steps would take "
-                  f"{seconds * (args.total_steps - first_step) / 3600:,.0f} hours; a run sized for a CPU is `bash "
-                  f"{CPU_RECIPE}` (README, CPU recipe). Continuing as asked.")
         if step % args.log_every == 0 or step == args.total_steps:
             sps = (step - segment_step) / (time.time() - segment_start)
             writer.add_scalar("losses/loss", mean_loss.item(), step)
             writer.add_scalar("charts/learning_rate", lr_scheduler.get_last_lr()[0], step)
             writer.add_scalar("charts/SPS", sps, step)
             bar.set_postfix(loss=f"{mean_loss.item():.4f}", sps=f"{sps:.1f}")
-        if step % args.eval_every == 0 or step == args.total_steps:
-            if main:
-                try:
-                    run_evaluation()
-                except UserError as exc:
-                    bar.close()
-                    fail(f"{exc} at step {step} ({kept_checkpoint()})")
-            if world_size > 1:
-                dist.barrier()  # the other ranks wait for rank 0's evaluation and checkpoint
+        # 4. Evaluation and checkpoint, on rank 0 while the others wait.
+        if (step % args.eval_every == 0 or step == args.total_steps) and main:
+            train_seconds += time.time() - segment_start
+            eval_start = time.time()
+            try:
+                result = evaluate(ema, normalizer, diffusion, env_args, args, device,
+                                  video_dir and os.path.join(video_dir, str(step)), desc=f"eval @ {step}")
+            except UserError as exc:
+                bar.close()
+                fail(f"{exc} at step {step} ({kept})")
+            result.update(step=step, train_seconds=round(train_seconds, 3),
+                          eval_seconds=round(time.time() - eval_start, 3))
+            history.append(result)
+            write_json(eval_path, {"dataset": dataset, "evaluations": history, "summary": summarize(history)})
+            log_evaluation(writer, result, step)
+            writer.add_scalar("perf/inference_ms_per_chunk_batch1", result["inference_ms_batch1"], step)
+            writer.add_scalar(f"perf/inference_ms_per_chunk_batch{min(args.num_envs, args.eval_episodes)}",
+                              result["inference_ms_batch"], step)
+            tqdm.write(f"step={step} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
+                       f"inference={result['inference_ms_batch1']:.1f} ms/chunk")
+            if args.save_model:
+                path = os.path.join(run_dir, "checkpoint.pt")
+                save_checkpoint(path, {
+                    "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+                    "lr_scheduler": lr_scheduler.state_dict(), "step": step,
+                    "rng": {"generator": generator.get_state(), "generator_device": device.type,
+                            "torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+                            "python": random.getstate()},
+                    "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
+                    "script": os.path.basename(__file__), "args": {**asdict(args), "run_name": run_name},
+                    "env_args": env_args, "num_parameters": n_params, "train_seconds": train_seconds,
+                    "dataset": dataset})
+                kept = f"the last good checkpoint, step {step}, is kept in {run_dir}/checkpoint.pt"
+                if args.keep_checkpoints:
+                    shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
+            segment_start, segment_step = time.time(), step
+        if (step % args.eval_every == 0 or step == args.total_steps) and world_size > 1:
+            dist.barrier()
     bar.close()
     if world_size > 1:
         agree = ranks_agree(model, world_size)

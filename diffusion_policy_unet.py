@@ -19,7 +19,6 @@ The robomimic twin is diffusion_policy_unet_robomimic.py.
 # ---------------------------------------------------------------------------------------------------------- imports
 import copy
 import datetime
-import hashlib
 import json
 import math
 import os
@@ -118,10 +117,7 @@ class Args:
     eval_episodes: int = 50
     """episodes per evaluation (the standard protocol: 50)"""
     eval_seed: int = 100_000
-    """seed of the first evaluation episode; episode i uses eval_seed + i (disjoint from the demonstrations)"""
-    eval_states: Literal["dp", "gym", "single"] = "dp"
-    """initial states of the episodes: dp = Diffusion Policy's test states of their seeds; gym = gym-pusht's
-    reset(seed) draw; single = CleanDiffuser's one state for --seed, in every episode (see `initial_states`)"""
+    """seed of the first evaluation episode; episode i starts from Diffusion Policy's test state of eval_seed + i"""
     num_envs: int = 50
     """evaluation envs stepped together, with one batched denoising call per replanning step"""
     max_episode_steps: int = 300
@@ -151,55 +147,6 @@ class Args:
 # Architecture flags: a checkpoint can only be resumed or evaluated by a network built from the same values.
 ARCH_KEYS = ("obs_type", "horizon", "obs_steps", "action_steps", "down_dims", "kernel_size", "n_groups",
              "step_embed_dim", "obs_embed_dim", "diffusion_steps")
-# The CPU-sized run of this script, named when the full recipe starts on a CPU.
-CPU_RECIPE = "benchmarks/pusht_cpu_recipe_unet.sh"
-
-
-class UserError(Exception):
-    """A problem with the user's input: reported as one line, without a traceback."""
-
-
-def fail(message: str):
-    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank fails alike; rank 0 says why
-        print(f"error: {message}", file=sys.stderr)
-    else:  # torchrun stops every rank once one exits: the others wait, so rank 0 gets to print before it is stopped
-        time.sleep(10)
-    raise SystemExit(2)
-
-
-def check_args(args: Args):
-    """Reject flag combinations that cannot work, before any work starts."""
-    if args.env_id != "pusht":
-        raise UserError(f"--env-id {args.env_id} is not supported by this file; use --env-id pusht")
-    if args.obs_steps < 1 or args.action_steps < 1 or args.horizon < 1:
-        raise UserError("--horizon, --obs-steps and --action-steps must all be at least 1")
-    if args.action_steps > args.horizon - args.obs_steps + 1:
-        raise UserError(f"--action-steps {args.action_steps} does not fit: the executed actions start at index "
-                        f"obs_steps-1={args.obs_steps - 1}, so action_steps must be <= horizon - obs_steps + 1 = "
-                        f"{args.horizon - args.obs_steps + 1}")
-    if args.horizon % 4 != 0:
-        raise UserError(f"--horizon {args.horizon} must be divisible by 4: the U-Net halves it twice and "
-                        f"doubles it back (try --horizon {max(4, args.horizon // 4 * 4)})")
-    if len(args.down_dims) < 1 or any(w % args.n_groups != 0 for w in args.down_dims):
-        raise UserError(f"GroupNorm cannot split --down-dims {' '.join(map(str, args.down_dims))} into --n-groups "
-                        f"{args.n_groups}; every width must be a multiple of it")
-    if args.kernel_size % 2 == 0:
-        raise UserError(f"--kernel-size {args.kernel_size} must be odd so the convolutions keep the horizon")
-    if args.step_embed_dim % 2 != 0 or args.step_embed_dim < 4:
-        raise UserError(f"--step-embed-dim {args.step_embed_dim} must be even and at least 4")
-    if args.diffusion_steps < 1:
-        raise UserError("--diffusion-steps must be at least 1")
-    if args.batch_size < 1 or args.total_steps < 1 or args.eval_every < 1:
-        raise UserError("--batch-size, --total-steps and --eval-every must be at least 1")
-    if args.eval_episodes < 1 or args.num_envs < 1:
-        raise UserError("--eval-episodes and --num-envs must be at least 1")
-    if args.eval_only and args.checkpoint is None:
-        raise UserError("--eval-only needs --checkpoint PATH")
-    if args.eval_only and args.resume is not None:
-        raise UserError("--eval-only and --resume exclude each other; pass --checkpoint PATH with --eval-only")
-    for flag, path in (("--checkpoint", args.checkpoint), ("--resume", args.resume)):
-        if path is not None and not os.path.isfile(path):
-            raise UserError(f"{flag} {path} does not exist")
 
 
 # ------------------------------------------------------------------------------------------------------ environment
@@ -249,7 +196,8 @@ def dp_initial_state(seed: int) -> np.ndarray:
     """Diffusion Policy's test state for `seed` (PushTEnv.reset): [agent x, agent y, block x, block y, block angle].
 
     DP draws it with the legacy np.random.RandomState(seed); gym-pusht's reset(seed) draws from gymnasium's PCG64
-    generator instead, so the same seed gives another state there (`gym_initial_state`).
+    generator instead, so the same seed gives another state there (benchmarks/pusht_protocols.py evaluates from
+    those, and from CleanDiffuser's single state).
     """
     rs = np.random.RandomState(seed)
     agent = [rs.randint(50, 450), rs.randint(50, 450)]
@@ -257,47 +205,11 @@ def dp_initial_state(seed: int) -> np.ndarray:
     return np.array(agent + block + [rs.randn() * 2 * np.pi - np.pi], dtype=np.float64)
 
 
-def gym_initial_state(seed: int) -> np.ndarray:
-    """The state gym-pusht's reset(seed=seed) draws (its `np_random`, gymnasium's seeding of PCG64)."""
-    rng, _ = gym.utils.seeding.np_random(seed)
-    agent = [rng.integers(50, 450), rng.integers(50, 450)]
-    block = [rng.integers(100, 400), rng.integers(100, 400)]
-    return np.array(agent + block + [rng.uniform(-np.pi, np.pi)], dtype=np.float64)
-
-
-def cleandiffuser_initial_state(seed: int) -> np.ndarray:
-    """The one state CleanDiffuser's Push-T pipelines (pipelines/dp_pusht.py) evaluate from, for training seed `seed`.
-
-    It seeds numpy's global RNG with the training seed, then builds one env, which draws its own seed once,
-    np.random.randint(0, 25536), and is never reseeded: every reset, in every episode of every evaluation, replays
-    Diffusion Policy's draw for that env seed (seed 0: env seed 2732, state [297, 62, 165, 331, 6.146]).
-    """
-    return dp_initial_state(np.random.RandomState(seed).randint(0, 25536))
-
-
 def initial_states(args) -> np.ndarray:
-    """(eval_episodes, 5) initial states of the evaluation episodes, in episode order; episode i has seed eval_seed + i.
-
-    "dp" and "gym" set their state through gym-pusht's `reset_to_state`, which, like Diffusion Policy's test envs
-    (`legacy_test: True` in its pusht_lowdim task), sets the block's position before its angle. "single" is
-    CleanDiffuser's protocol: one state for all episodes, set with the angle first (its env has legacy=False).
-    """
-    if args.eval_states == "single":
-        return np.repeat(cleandiffuser_initial_state(args.seed)[None], args.eval_episodes, axis=0)
-    draw = dp_initial_state if args.eval_states == "dp" else gym_initial_state
-    return np.stack([draw(seed) for seed in range(args.eval_seed, args.eval_seed + args.eval_episodes)])
-
-
-def set_pusht_state(env, state):
-    """Put an unwrapped PushTEnv in a dataset state exactly.
-
-    The block's angle is set before its position: pymunk rotates bodies about their centre of gravity, so setting
-    the angle last (as gym-pusht's `reset_to_state` does) moves the block away from the recorded pose.
-    """
-    env.agent.position = list(state[:2])
-    env.block.angle = float(state[4])
-    env.block.position = list(state[2:4])
-    env.space.step(env.dt)
+    """(eval_episodes, 5) initial states of the evaluation episodes; episode i starts from the state of seed
+    eval_seed + i, set through gym-pusht's `reset_to_state`, which, like Diffusion Policy's test envs
+    (`legacy_test: True` in its pusht_lowdim task), sets the block's position before its angle."""
+    return np.stack([dp_initial_state(seed) for seed in range(args.eval_seed, args.eval_seed + args.eval_episodes)])
 
 
 # ------------------------------------------------------------------------------------------------------------- data
@@ -325,97 +237,66 @@ def locate_dataset(args: Args) -> str:
     for root in roots:
         if (root / DATASET_RELPATH).exists():
             return str(root / DATASET_RELPATH)
-    target_root = Path(__file__).resolve().parent / "data"
+    target = Path(__file__).resolve().parent / "data" / DATASET_RELPATH
     try:
-        download_dataset(args.dataset_url, target_root)
+        download_dataset(args.dataset_url, target)
     except Exception as exc:  # any network or archive failure ends in the same clear message
         tried = ", ".join(str(root / DATASET_RELPATH) for root in roots)
         raise UserError(f"no Push-T dataset found (tried {tried}) and downloading {args.dataset_url} failed "
                         f"({type(exc).__name__}: {exc}); download pusht.zip by hand and pass --dataset-path")
-    return str(target_root / DATASET_RELPATH)
+    return str(target)
 
 
-def download_dataset(url: str, target_root: Path):
-    """Download pusht.zip with a progress bar and unpack it into target_root (it holds pusht/*.zarr)."""
+def download_dataset(url: str, target: Path):
+    """Download pusht.zip with a progress bar and move its pusht_cchi_v7_replay.zarr to `target`."""
     with tempfile.TemporaryDirectory() as tmp:
         archive = os.path.join(tmp, "pusht.zip")
         with urllib.request.urlopen(url, timeout=30) as response, open(archive, "wb") as out:
-            total = int(response.headers.get("Content-Length") or 0)
-            with tqdm(total=total, unit="B", unit_scale=True, desc="downloading pusht.zip") as bar:
+            with tqdm(total=int(response.headers.get("Content-Length") or 0), unit="B", unit_scale=True,
+                      desc="downloading pusht.zip") as bar:
                 while chunk := response.read(1 << 20):
-                    out.write(chunk)
-                    bar.update(len(chunk))
+                    bar.update(out.write(chunk))
         with zipfile.ZipFile(archive) as zf:
             zf.extractall(tmp)
-        found = list(Path(tmp).rglob("pusht_cchi_v7_replay.zarr"))
+        found = list(Path(tmp).rglob(target.name))
         if not found:
-            raise RuntimeError("the archive holds no pusht_cchi_v7_replay.zarr")
-        (target_root / "pusht").mkdir(parents=True, exist_ok=True)
-        shutil.move(str(found[0]), str(target_root / DATASET_RELPATH))
+            raise RuntimeError(f"the archive holds no {target.name}")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(found[0]), str(target))
 
 
 def load_pusht_zarr(path: str) -> dict:
-    """Read and validate Diffusion Policy's replay buffer: data/{state,action,keypoint}, meta/episode_ends."""
+    """Read Diffusion Policy's replay buffer, data/{state,action,keypoint} and meta/episode_ends, and say in one line
+    what is wrong with a damaged or partial download."""
     try:
         root = zarr.open_group(path, mode="r")
     except Exception as exc:
         raise UserError(f"{path} is not a readable zarr group ({type(exc).__name__}); re-download the dataset")
-    expected = {"data/state": (5,), "data/action": (2,), "data/keypoint": (9, 2), "meta/episode_ends": ()}
     arrays = {}
-    for key, tail in expected.items():
-        try:
-            array = root[key]
-        except Exception:
+    for key, tail in (("data/state", (5,)), ("data/action", (2,)), ("data/keypoint", (9, 2)),
+                      ("meta/episode_ends", ())):
+        array = root.get(key)
+        if array is None:
             raise UserError(f"{path} has no '{key}' array; the dataset is incomplete, re-download it")
         if tuple(array.shape[1:]) != tail:
-            raise UserError(f"{path}: '{key}' has shape {tuple(array.shape)}, expected (N, {', '.join(map(str, tail))})"
-                            .replace(", )", ")"))
-        # zarr silently fills a missing chunk with the fill value; count them instead.
-        if array.nchunks_initialized != array.nchunks:
+            raise UserError(f"{path}: '{key}' has shape {tuple(array.shape)}, expected (N, *{tail})")
+        if array.nchunks_initialized != array.nchunks:  # zarr silently fills a missing chunk with its fill value
             raise UserError(f"{path}: '{key}' is missing {array.nchunks - array.nchunks_initialized} of its "
                             f"{array.nchunks} chunks; the dataset is incomplete, re-download it")
-        try:
-            arrays[key.split("/")[1]] = np.asarray(array[:])
-        except Exception as exc:
-            raise UserError(f"{path}: '{key}' cannot be read ({type(exc).__name__}); the dataset is corrupt")
-    n = len(arrays["state"])
-    ends = arrays["episode_ends"].astype(np.int64)
-    if len(arrays["action"]) != n or len(arrays["keypoint"]) != n:
-        raise UserError(f"{path}: state, action and keypoint have different lengths "
-                        f"({n}, {len(arrays['action'])}, {len(arrays['keypoint'])})")
-    if len(ends) == 0 or ends[-1] != n or np.any(np.diff(ends) <= 0) or ends[0] <= 0:
-        raise UserError(f"{path}: meta/episode_ends must increase strictly and end at {n}")
-    for key in ("state", "action", "keypoint"):
-        if not np.isfinite(arrays[key]).all():
-            raise UserError(f"{path}: '{key}' contains NaN or inf values; the dataset is corrupt")
+        arrays[key.split("/")[1]] = np.asarray(array[:])
+    n, ends = len(arrays["state"]), arrays["episode_ends"].astype(np.int64)
+    if len(arrays["action"]) != n or len(ends) == 0 or ends[-1] != n or np.any(np.diff(ends) <= 0) or ends[0] <= 0:
+        raise UserError(f"{path}: the lengths of state and action and meta/episode_ends disagree; re-download it")
     arrays["episode_ends"] = ends
     return arrays
 
 
 def dataset_identity(path: str) -> dict:
-    """Which data a run learned from, recorded in its checkpoint and eval.json so that a reported number can be
-    traced to one dataset: the absolute path and the SHA-256 of the bytes (for a folder, such as Push-T's zarr
-    store, of every file's relative path and bytes, in sorted order)."""
+    """Which data a run learned from, kept in its checkpoint and eval.json: the absolute path and the size in bytes
+    (of every file, for a folder such as the zarr store). benchmarks/dataset_hash.py hashes the content."""
     root = Path(path)
-    files = sorted(p for p in root.rglob("*") if p.is_file()) if root.is_dir() else [root]
-    digest = hashlib.sha256()
-    for file in files:
-        if root.is_dir():
-            digest.update(file.relative_to(root).as_posix().encode() + b"\0")
-        with open(file, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                digest.update(block)
-    return {"path": str(root.resolve()), "sha256": digest.hexdigest()}
-
-
-def content_digest(arrays) -> str:
-    """SHA-256 of the arrays a run learned from: each one's dtype, shape and bytes, in order. Unlike the file's hash
-    it follows the demos, not the file: two writes of the same demos hash the same (an HDF5 file stores its creation
-    times), while another selection of episodes or observation keys hashes differently."""
-    digest = hashlib.sha256()
-    for a in map(np.ascontiguousarray, arrays):
-        digest.update(f"{a.dtype.str} {a.shape}\0".encode() + a.tobytes())
-    return digest.hexdigest()
+    files = [p for p in root.rglob("*") if p.is_file()] if root.is_dir() else [root]
+    return {"path": str(root.resolve()), "bytes": sum(f.stat().st_size for f in files)}
 
 
 def load_dataset(args) -> dict:
@@ -629,13 +510,9 @@ class DDPM:
         ab = self.alpha_bars[k].view(-1, *([1] * (x0.dim() - 1)))
         return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
 
-    def loss(self, model, x0, obs, generator, part: slice = slice(None)):
-        """Eq. (4): MSE between the sampled noise and the network's prediction, at a uniformly drawn step. Noise and
-        steps are drawn for the whole batch and only `part` of it (a rank's slice under torchrun) is predicted, so
-        that N ranks draw what one process draws. The loss is float32 also when the network runs in bf16."""
-        noise = torch.randn(x0.shape, generator=generator, device=x0.device)
-        k = torch.randint(0, self.num_steps, (x0.shape[0],), generator=generator, device=x0.device)
-        x0, obs, noise, k = x0[part], obs[part], noise[part], k[part]
+    def loss(self, model, x0: torch.Tensor, obs: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Eq. (4): MSE between the noise eps ~ N(0, I) and the network's prediction from x_k, at steps k drawn
+        uniformly from 0 .. K-1 (the caller draws both). The loss is float32 also when the network runs in bf16."""
         return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs).float(), noise)
 
     def step(self, eps: torch.Tensor, k: int, x_k: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
@@ -659,7 +536,8 @@ class DDPM:
 
 # ------------------------------------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str] = None, desc: str = "eval"):
+def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str] = None, desc: str = "eval",
+             states: Optional[np.ndarray] = None):
     """Roll out the policy in `args.eval_episodes` episodes, `args.num_envs` at a time, with receding horizon control.
 
     Each replanning step feeds the last `obs_steps` observations and executes `action_steps` of the `horizon`
@@ -673,14 +551,15 @@ def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str
     Then the newest 2 observations are fed again at time t+8. At the start of an episode the first observation is
     repeated to fill the history, as the training windows repeat the first frame.
 
-    Returns the per-episode seeds, initial states, scores (max over the episode of clip(coverage / 0.95, 0, 1)) and
-    successes (coverage > 0.95 at some step), plus the mean inference time per batched chunk and per batch-1 chunk.
+    Episodes start from `states` ((eval_episodes, 5), default `initial_states(args)`). Returns the per-episode seeds,
+    initial states, scores (max over the episode of clip(coverage / 0.95, 0, 1)) and successes (coverage > 0.95 at
+    some step), plus the median inference time per batched chunk and per batch-1 chunk.
     """
     model.eval()
     generator = torch.Generator(device=device).manual_seed(args.eval_seed)  # eval never touches the training RNG
     num_envs = min(args.num_envs, args.eval_episodes)
     seeds = [args.eval_seed + i for i in range(args.eval_episodes)]
-    states = initial_states(args)  # (E, 5)
+    states = initial_states(args) if states is None else states  # (E, 5)
     scores, successes, chunk_ms = [], [], []
     envs = gym.vector.SyncVectorEnv([make_env(args.max_episode_steps) for _ in range(num_envs)])
     bar = tqdm(total=args.eval_episodes, desc=desc, leave=False)
@@ -690,10 +569,6 @@ def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str
         state, _ = envs.reset(seed=round_seeds + [None] * (num_envs - n))  # also clears the vector env's autoreset
         for i in range(n):  # then each episode starts from its own initial state
             state[i] = envs.envs[i].reset(options={"reset_to_state": states[first + i]})[0]
-            if args.eval_states == "single":  # CleanDiffuser's setter: a fresh space, the angle before the position
-                envs.envs[i].unwrapped._setup()
-                set_pusht_state(envs.envs[i].unwrapped, states[first + i])
-                state[i] = envs.envs[i].unwrapped.get_obs()
         obs = state_to_obs(state, args.obs_type)  # (N, Do)
         history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (N, To, Do)
         done = np.zeros(num_envs, dtype=bool)
@@ -742,7 +617,7 @@ def evaluate(model, normalizer, diffusion, args, device, video_dir: Optional[str
         diffusion.sample(model, single, args.horizon, normalizer["action"].scale.numel(), generator).cpu()
         single_ms.append((time.perf_counter() - start) * 1000)
     model.train()
-    return {"eval_states": args.eval_states, "seeds": seeds, "initial_states": states.tolist(),
+    return {"eval_states": "dp", "seeds": seeds, "initial_states": states.tolist(),
             "scores": scores, "successes": successes,
             "score": float(np.mean(scores)), "success_rate": float(np.mean(successes)),
             "inference_ms_batch": float(np.median(chunk_ms)), "inference_ms_batch1": float(np.median(single_ms[1:]))}
@@ -753,6 +628,70 @@ def summarize(history: list) -> dict:
     last, window = history[-1], history[-10:]
     return {"last_step": last["step"], "last_score": last["score"], "last_success_rate": last["success_rate"],
             "max_score": max(e["score"] for e in window), "max_success_rate": max(e["success_rate"] for e in window)}
+
+
+def log_evaluation(writer, result: dict, step: int):
+    """An evaluation's metrics in TensorBoard, under eval/."""
+    for key in ("score", "success_rate"):
+        writer.add_scalar(f"eval/{key}", result[key], step)
+
+
+# ------------------------------------------------------------------------ infrastructure: errors, checkpoints, torchrun
+class UserError(Exception):
+    """A problem with the user's input: reported as one line, without a traceback."""
+
+
+def fail(message: str):
+    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank fails alike; rank 0 says why
+        print(f"error: {message}", file=sys.stderr)
+    else:  # torchrun stops every rank once one exits: the others wait, so rank 0 gets to print before it is stopped
+        time.sleep(10)
+    raise SystemExit(2)
+
+
+def check_args(args: Args):
+    """Reject flag combinations that cannot work, before any work starts."""
+    problems = [
+        (args.env_id != "pusht", f"--env-id {args.env_id} is not supported by this file; use --env-id pusht"),
+        (min(args.obs_steps, args.action_steps, args.horizon) < 1,
+         "--horizon, --obs-steps and --action-steps must all be at least 1"),
+        (args.action_steps > args.horizon - args.obs_steps + 1,
+         f"--action-steps {args.action_steps} does not fit: the executed actions start at index obs_steps-1="
+         f"{args.obs_steps - 1}, so action_steps must be <= horizon - obs_steps + 1 = "
+         f"{args.horizon - args.obs_steps + 1}"),
+        (args.horizon % 4 != 0,
+         f"--horizon {args.horizon} must be divisible by 4: the U-Net halves it twice and doubles it back (try "
+         f"--horizon {max(4, args.horizon // 4 * 4)})"),
+        (len(args.down_dims) < 1 or any(w % args.n_groups != 0 for w in args.down_dims),
+         f"GroupNorm cannot split --down-dims {' '.join(map(str, args.down_dims))} into --n-groups {args.n_groups}; "
+         f"every width must be a multiple of it"),
+        (args.kernel_size % 2 == 0,
+         f"--kernel-size {args.kernel_size} must be odd so the convolutions keep the horizon"),
+        (args.step_embed_dim % 2 != 0 or args.step_embed_dim < 4,
+         f"--step-embed-dim {args.step_embed_dim} must be even and at least 4"),
+        (min(args.diffusion_steps, args.batch_size, args.total_steps, args.eval_every, args.eval_episodes,
+             args.num_envs) < 1,
+         "--diffusion-steps, --batch-size, --total-steps, --eval-every, --eval-episodes and --num-envs must be >= 1"),
+    ]
+    for bad, message in problems:
+        if bad:
+            raise UserError(message)
+
+
+def check_run_args(args, world_size: int):
+    """The flags of checkpoints and torchrun, the same in every script."""
+    if args.eval_only and args.checkpoint is None:
+        raise UserError("--eval-only needs --checkpoint PATH")
+    if args.eval_only and args.resume is not None:
+        raise UserError("--eval-only and --resume exclude each other; pass --checkpoint PATH with --eval-only")
+    for flag, path in (("--checkpoint", args.checkpoint), ("--resume", args.resume)):
+        if path is not None and not os.path.isfile(path):
+            raise UserError(f"{flag} {path} does not exist")
+    if args.batch_size % world_size != 0:
+        raise UserError(f"--batch-size {args.batch_size} does not split into {world_size} equal slices, one per "
+                        f"torchrun process; use a multiple of {world_size}")
+    if args.eval_only and world_size > 1:
+        raise UserError("--eval-only runs in one process: start it with python, not torchrun")
 
 
 def write_json(path: str, payload):
@@ -779,53 +718,47 @@ def load_checkpoint(path: str) -> dict:
     if missing:
         raise UserError(f"{path} is not a checkpoint of this script (missing {', '.join(missing)})")
     script = os.path.basename(__file__)
-    saved_by = ckpt.get("script")  # checkpoints of older versions do not say; their architecture keys do
-    if saved_by not in (None, script) or not all(key in ckpt["args"] for key in ARCH_KEYS):
-        raise UserError(f"{path} was written by {saved_by or 'another script'}, not {script}; evaluate or resume it "
-                        f"with the script that trained it")
+    if ckpt.get("script", script) != script or not all(key in ckpt["args"] for key in ARCH_KEYS):
+        raise UserError(f"{path} was written by {ckpt.get('script') or 'another script'}, not {script}; evaluate or "
+                        f"resume it with the script that trained it")
     return ckpt
 
 
-def check_same_architecture(args: Args, ckpt: dict, path: str):
+def check_resumable(args: Args, ckpt: dict, path: str):
+    """A checkpoint resumes with the architecture flags it was trained with, on the device type it was saved on."""
     saved = ckpt["args"]
     diffs = [f"--{k.replace('_', '-')} {saved.get(k)} (you passed {getattr(args, k)})"
              for k in ARCH_KEYS if saved.get(k) != getattr(args, k)]
     if diffs:
         raise UserError(f"{path} was trained with a different architecture: {'; '.join(diffs)}; "
                         f"pass the original run's flags with --resume")
+    saved_on, here = ckpt["rng"]["generator_device"], "cuda" if torch.cuda.is_available() and args.cuda else "cpu"
+    if saved_on != here:  # a random generator's state belongs to its device type
+        raise UserError(f"{path} was saved on {saved_on}; resume it on {saved_on} too")
 
 
-# ------------------------------------------------------------------------------------------ distributed training
 # `torchrun --nproc-per-node N <script>.py ...` trains with DistributedDataParallel: every rank draws the same global
 # batch (window indices, noise, diffusion steps) from the same seeded generator and trains on its own slice, so the
 # averaged gradient is the full batch's and N ranks train as one process would, up to float rounding. Rank 0 alone
 # evaluates and writes logs, eval.json, videos and checkpoints while the others wait.
-def world_size_of() -> int:
-    """The number of processes torchrun started (1 for a plain `python` run)."""
-    return int(os.environ.get("WORLD_SIZE", "1"))
-
-
-def init_distributed(args) -> tuple:
-    """(rank, world size, device). Under torchrun this joins the process group, NCCL on GPUs (one per rank) and gloo
-    on CPUs; a plain run initializes nothing."""
-    world_size = world_size_of()
+def init_distributed(args, world_size: int) -> tuple:
+    """(rank, device). Under torchrun this joins the process group, NCCL on GPUs (one per rank) and gloo on CPUs."""
     cuda = torch.cuda.is_available() and args.cuda
     if world_size == 1:
-        return 0, 1, torch.device("cuda" if cuda else "cpu")
+        return 0, torch.device("cuda" if cuda else "cpu")
     device = torch.device("cuda", int(os.environ["LOCAL_RANK"])) if cuda else torch.device("cpu")
     if cuda:
         torch.cuda.set_device(device)
     # the other ranks wait while rank 0 evaluates: allow that far longer than the default timeout
     dist.init_process_group("nccl" if cuda else "gloo", timeout=datetime.timedelta(hours=2))
-    return dist.get_rank(), world_size, device
+    return dist.get_rank(), device
 
 
 def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
     """The mean of a scalar over the ranks (the value itself in a plain run)."""
-    if world_size == 1:
-        return value.detach()
     total = value.detach().clone()
-    dist.all_reduce(total)
+    if world_size > 1:
+        dist.all_reduce(total)
     return total / world_size
 
 
@@ -849,24 +782,18 @@ class NoWriter:
 # ------------------------------------------------------------------------------------------------------------- main
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))  # the processes torchrun started (1 for a plain python run)
     try:
         check_args(args)
-        if args.batch_size % world_size_of() != 0:
-            raise UserError(f"--batch-size {args.batch_size} does not split into {world_size_of()} equal slices, one "
-                            f"per torchrun process; use a multiple of {world_size_of()}")
-        if args.eval_only and world_size_of() > 1:
-            raise UserError("--eval-only runs in one process: start it with python, not torchrun")
-        ckpt = None
-        if args.eval_only:
-            ckpt = load_checkpoint(args.checkpoint)
-            for key in ARCH_KEYS:  # the network comes from the checkpoint, the evaluation settings from the flags
+        check_run_args(args, world_size)
+        ckpt = load_checkpoint(args.checkpoint if args.eval_only else args.resume) if args.eval_only or args.resume \
+            else None
+        if args.eval_only:  # the network comes from the checkpoint, the evaluation settings from the flags
+            for key in ARCH_KEYS:
                 setattr(args, key, ckpt["args"][key])
-        elif args.resume is not None:
-            ckpt = load_checkpoint(args.resume)
-            check_same_architecture(args, ckpt, args.resume)
-        data = None
-        if not args.eval_only:
-            data = load_dataset(args)
+        elif ckpt is not None:
+            check_resumable(args, ckpt, args.resume)
+        data = None if args.eval_only else load_dataset(args)
     except UserError as exc:
         fail(str(exc))
 
@@ -876,15 +803,16 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.num_threads > 0:
         torch.set_num_threads(args.num_threads)
-    rank, world_size, device = init_distributed(args)
+    rank, device = init_distributed(args, world_size)
     main = rank == 0  # only rank 0 prints, evaluates and writes
-    part = slice(rank * args.batch_size // world_size, (rank + 1) * args.batch_size // world_size)  # its slice
 
-    if not args.eval_only:
-        # Data: the whole low-dim dataset lives on the device; batches are gathered by index. This comes before
-        # anything is written, so that resuming on other data stops here.
+    # Data: the whole low-dim dataset lives on the device, normalized; batches are gathered by window index.
+    if args.eval_only:
+        normalizer = {k: Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
+        dataset = ckpt.get("dataset")  # what the checkpoint was trained on
+    else:
         episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
-        windows = training_windows(data["episode_ends"], episodes, args)
+        windows = training_windows(data["episode_ends"], episodes, args)  # (W, H) frame indices
         obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
         action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
         used_frames = torch.as_tensor(np.unique(windows), device=device)
@@ -892,39 +820,36 @@ if __name__ == "__main__":
                       "action": Normalizer.fit(action_all[used_frames]).to(device)}
         obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
         windows = torch.as_tensor(windows, device=device)
-        for key, value in (ckpt["normalizer"].items() if ckpt is not None else ()):
-            if not (torch.equal(value["low"], normalizer[key].low.cpu())
-                    and torch.equal(value["high"], normalizer[key].high.cpu())):
+        for key, saved in (ckpt["normalizer"].items() if ckpt is not None else ()):  # before anything is written
+            if not (torch.equal(saved["low"], normalizer[key].low.cpu())
+                    and torch.equal(saved["high"], normalizer[key].high.cpu())):
                 fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
                      f"the dataset and --max-train-episodes of the original run")
-        dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows),
-                   "content_sha256": content_digest([data["obs"], data["action"], data["episode_ends"], episodes])}
+        dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows)}
         if main:
-            print(f"dataset: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
-    else:  # what the checkpoint was trained on (None for a checkpoint saved before this was recorded)
-        dataset = ckpt.get("dataset")
+            print(f"dataset: {dataset['path']}: {len(episodes)} episodes, {len(used_frames)} frames, "
+                  f"{len(windows)} windows")
 
-    if ckpt is not None and args.resume is not None:
+    if args.resume is not None:
         run_name = ckpt["args"]["run_name"]  # a resumed run continues in its own folder
     else:
-        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        if args.eval_only:
-            run_name += "__eval"
+        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}" + ("__eval" * args.eval_only)
     run_dir = os.path.join("runs", run_name)
     if main:
-        if (ckpt is None or args.eval_only) and os.path.exists(run_dir):
+        if args.resume is None and os.path.exists(run_dir):
             fail(f"{run_dir} already exists; wait a second and start again")
         os.makedirs(run_dir, exist_ok=True)
+    eval_path = os.path.join(run_dir, "eval.json")
+    video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
 
     obs_dim, action_dim = dims_of(args)
     model = build_model(args, obs_dim, action_dim).to(device)
-    ema = copy.deepcopy(model).requires_grad_(False)
+    ema = copy.deepcopy(model).requires_grad_(False)  # the evaluated weights
     n_params = sum(p.numel() for p in model.parameters())
+    diffusion = DDPM(args.diffusion_steps, device)
     if main:
         print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
               f"action {action_dim}, horizon {args.horizon})" + (f", {world_size} ranks" if world_size > 1 else ""))
-    diffusion = DDPM(args.diffusion_steps, device)
-
     if args.track and main:
         import wandb
 
@@ -934,18 +859,14 @@ if __name__ == "__main__":
     writer.add_text("hyperparameters",
                     "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{k}|{v}|" for k, v in vars(args).items()])))
     writer.add_scalar("charts/num_parameters", n_params, 0)
-    eval_path = os.path.join(run_dir, "eval.json")
-    video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
 
     if args.eval_only:
-        normalizer = {k: Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
         ema.load_state_dict(ckpt["ema"])
         eval_start = time.time()
         result = evaluate(ema, normalizer, diffusion, args, device, video_dir)
         result.update(step=ckpt["step"], checkpoint=args.checkpoint, eval_seconds=round(time.time() - eval_start, 1))
         write_json(eval_path, {"dataset": dataset, "evaluations": [result], "summary": summarize([result])})
-        writer.add_scalar("eval/score", result["score"], ckpt["step"])
-        writer.add_scalar("eval/success_rate", result["success_rate"], ckpt["step"])
+        log_evaluation(writer, result, ckpt["step"])
         writer.close()
         print(f"eval-only step={ckpt['step']} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
               f"({args.eval_episodes} episodes from seed {args.eval_seed}, {result['eval_seconds']:.1f} s, "
@@ -963,76 +884,24 @@ if __name__ == "__main__":
     lr_scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
     generator = torch.Generator(device=device).manual_seed(args.seed)  # batches, noise and steps all draw from this
 
-    step, history = 0, []
-    if ckpt is not None:
-        try:
-            model.load_state_dict(ckpt["model"])
-            ema.load_state_dict(ckpt["ema"])
-        except RuntimeError as exc:
-            fail(f"{args.resume} does not fit this network ({str(exc).splitlines()[0]})")
+    step, history, train_seconds = 0, [], 0.0  # training time excludes evaluations and accumulates across resumes
+    if ckpt is not None:  # resume: every state the uninterrupted run would hold at this step
+        model.load_state_dict(ckpt["model"])
+        ema.load_state_dict(ckpt["ema"])
         optimizer.load_state_dict(ckpt["optimizer"])
         lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
-        step = ckpt["step"]
-        saved_device = ckpt["rng"].get("generator_device", "cpu")
-        if saved_device == device.type:
-            generator.set_state(ckpt["rng"]["generator"])
-        else:  # a CUDA generator's state does not fit a CPU generator, nor the other way round: reseed it, by step
-            generator.manual_seed(args.seed + step)
-            tqdm.write(f"warning: {args.resume} was saved on {saved_device}, this run is on {device.type}: the batch "
-                       f"sampler is reseeded, so batches from step {step} on differ from an uninterrupted run")
+        generator.set_state(ckpt["rng"]["generator"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         np.random.set_state(ckpt["rng"]["numpy"])
         random.setstate(ckpt["rng"]["python"])
+        step, train_seconds = ckpt["step"], ckpt["train_seconds"]
         if os.path.exists(eval_path):
             with open(eval_path) as f:
                 history = [e for e in json.load(f)["evaluations"] if e["step"] <= step]
         if main:
             print(f"resumed {args.resume} at step {step}")
-
-    def checkpoint_payload():
-        return {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
-                "lr_scheduler": lr_scheduler.state_dict(), "step": step,
-                "rng": {"generator": generator.get_state(), "generator_device": device.type,
-                        "torch": torch.get_rng_state(),
-                        "numpy": np.random.get_state(), "python": random.getstate()},
-                "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
-                "script": os.path.basename(__file__),
-                "args": {**asdict(args), "run_name": run_name}, "num_parameters": n_params,
-                "train_seconds": train_seconds, "dataset": dataset}
-
-    saved_step = ckpt["step"] if ckpt is not None else None
-
-    def kept_checkpoint():
-        if saved_step is None:
-            return "no checkpoint was saved" + ("" if args.save_model else "; --save-model keeps one")
-        return f"the last good checkpoint, step {saved_step}, is kept in {run_dir}/checkpoint.pt"
-
-    # Training time excludes evaluations; it accumulates across resumes.
-    train_seconds = ckpt.get("train_seconds", 0.0) if ckpt is not None else 0.0
-
-    def run_evaluation():
-        global saved_step, train_seconds, segment_start, segment_step
-        train_seconds += time.time() - segment_start
-        eval_start = time.time()
-        result = evaluate(ema, normalizer, diffusion, args, device, video_dir and os.path.join(video_dir, str(step)),
-                          desc=f"eval @ {step}")
-        result.update(step=step, train_seconds=round(train_seconds, 3), eval_seconds=round(time.time() - eval_start, 3))
-        history.append(result)
-        write_json(eval_path, {"dataset": dataset, "evaluations": history, "summary": summarize(history)})
-        writer.add_scalar("eval/score", result["score"], step)
-        writer.add_scalar("eval/success_rate", result["success_rate"], step)
-        writer.add_scalar("perf/inference_ms_per_chunk_batch1", result["inference_ms_batch1"], step)
-        writer.add_scalar(f"perf/inference_ms_per_chunk_batch{min(args.num_envs, args.eval_episodes)}",
-                          result["inference_ms_batch"], step)
-        tqdm.write(f"step={step} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
-                   f"inference={result['inference_ms_batch1']:.1f} ms/chunk")
-        if args.save_model:
-            path = os.path.join(run_dir, "checkpoint.pt")
-            save_checkpoint(path, checkpoint_payload())
-            saved_step = step
-            if args.keep_checkpoints:
-                shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
-        segment_start, segment_step = time.time(), step
+    kept = (f"the last good checkpoint, step {step}, is kept in {run_dir}/checkpoint.pt" if ckpt is not None else
+            "no checkpoint was saved" + ("" if args.save_model else "; --save-model keeps one"))
 
     model.train()
     train_model = model  # what the loss runs: the network, wrapped for DDP and compiled when asked
@@ -1042,54 +911,79 @@ if __name__ == "__main__":
         train_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     if args.compile:
         train_model = torch.compile(train_model, backend=args.compile_backend)
+    part = slice(rank * args.batch_size // world_size, (rank + 1) * args.batch_size // world_size)  # this rank's
     segment_start, segment_step = time.time(), step  # steps/s is measured between evaluations
-    # the first minute on a CPU: after 3 steps, say what a long run is in for
-    note_step = step + 3 if device.type == "cpu" and args.total_steps - step >= 100_000 else None
-    first_time, first_step = time.time(), step
     bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True, disable=not main)
     while step < args.total_steps:
-        batch = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
-        obs, actions = window_tensors(batch, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
+        # 1. A batch of windows, with its noise and diffusion steps, drawn for the whole batch on every rank.
+        frames = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
+        obs, actions = window_tensors(frames, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
+        noise = torch.randn(actions.shape, generator=generator, device=device)  # (B, H, Da)
+        k = torch.randint(0, args.diffusion_steps, (args.batch_size,), generator=generator, device=device)  # (B,)
+        # 2. The denoising loss of this rank's slice, and its gradient step.
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
-            loss = diffusion.loss(train_model, actions, obs, generator, part)
+            loss = diffusion.loss(train_model, actions[part], obs[part], noise[part], k[part])
         mean_loss = global_mean(loss, world_size)  # the whole batch's loss, the same on every rank
         if not torch.isfinite(mean_loss):
             bar.close()
             fail(f"the loss became {mean_loss.item()} at step {step + 1}; lower --learning-rate or check the data "
-                 f"({kept_checkpoint()})")
+                 f"({kept})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         lr_scheduler.step()
         step += 1
+        bar.update(1)
+        # 3. The EMA of the weights, which is what gets evaluated.
         decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy
         with torch.no_grad():
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1 - decay)
             for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. BatchNorm statistics: copied, not averaged
                 b_ema.copy_(b)
-        bar.update(1)
-        if step == note_step and main:
-            seconds = (time.time() - first_time) / (step - first_step)
-            print(f"note: no GPU in use: one training step takes {seconds:.3g} s here, so "
-                  f"{args.total_steps - first_step:,} steps would take "
-                  f"{seconds * (args.total_steps - first_step) / 3600:,.0f} hours; a run sized for a CPU is `bash "
-                  f"{CPU_RECIPE}` (README, CPU recipe). Continuing as asked.")
         if step % args.log_every == 0 or step == args.total_steps:
             sps = (step - segment_step) / (time.time() - segment_start)
             writer.add_scalar("losses/loss", mean_loss.item(), step)
             writer.add_scalar("charts/learning_rate", lr_scheduler.get_last_lr()[0], step)
             writer.add_scalar("charts/SPS", sps, step)
             bar.set_postfix(loss=f"{mean_loss.item():.4f}", sps=f"{sps:.1f}")
-        if step % args.eval_every == 0 or step == args.total_steps:
-            if main:
-                try:
-                    run_evaluation()
-                except UserError as exc:
-                    bar.close()
-                    fail(f"{exc} at step {step} ({kept_checkpoint()})")
-            if world_size > 1:
-                dist.barrier()  # the other ranks wait for rank 0's evaluation and checkpoint
+        # 4. Evaluation and checkpoint, on rank 0 while the others wait.
+        if (step % args.eval_every == 0 or step == args.total_steps) and main:
+            train_seconds += time.time() - segment_start
+            eval_start = time.time()
+            try:
+                result = evaluate(ema, normalizer, diffusion, args, device,
+                                  video_dir and os.path.join(video_dir, str(step)), desc=f"eval @ {step}")
+            except UserError as exc:
+                bar.close()
+                fail(f"{exc} at step {step} ({kept})")
+            result.update(step=step, train_seconds=round(train_seconds, 3),
+                          eval_seconds=round(time.time() - eval_start, 3))
+            history.append(result)
+            write_json(eval_path, {"dataset": dataset, "evaluations": history, "summary": summarize(history)})
+            log_evaluation(writer, result, step)
+            writer.add_scalar("perf/inference_ms_per_chunk_batch1", result["inference_ms_batch1"], step)
+            writer.add_scalar(f"perf/inference_ms_per_chunk_batch{min(args.num_envs, args.eval_episodes)}",
+                              result["inference_ms_batch"], step)
+            tqdm.write(f"step={step} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
+                       f"inference={result['inference_ms_batch1']:.1f} ms/chunk")
+            if args.save_model:
+                path = os.path.join(run_dir, "checkpoint.pt")
+                save_checkpoint(path, {
+                    "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+                    "lr_scheduler": lr_scheduler.state_dict(), "step": step,
+                    "rng": {"generator": generator.get_state(), "generator_device": device.type,
+                            "torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+                            "python": random.getstate()},
+                    "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
+                    "script": os.path.basename(__file__), "args": {**asdict(args), "run_name": run_name},
+                    "num_parameters": n_params, "train_seconds": train_seconds, "dataset": dataset})
+                kept = f"the last good checkpoint, step {step}, is kept in {run_dir}/checkpoint.pt"
+                if args.keep_checkpoints:
+                    shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
+            segment_start, segment_step = time.time(), step
+        if (step % args.eval_every == 0 or step == args.total_steps) and world_size > 1:
+            dist.barrier()
     bar.close()
     if world_size > 1:
         agree = ranks_agree(model, world_size)

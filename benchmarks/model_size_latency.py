@@ -14,6 +14,7 @@ three alike:
     python benchmarks/model_size_latency.py --markdown docs/benchmarks.md   # ... and rewrites the tracked doc
     python benchmarks/model_size_latency.py --repeats 1 --warmup 0 --configs pusht --out /tmp/x.json --markdown ""
 """
+import dataclasses
 import importlib.util
 import json
 import os
@@ -64,6 +65,15 @@ class Args:
     """JSON results"""
     markdown: str = ""
     """Markdown file to (re)write with the tables, e.g. docs/benchmarks.md; empty (the default): print them only"""
+    smoke: bool = False
+    """tiny networks (the tests' widths, 5 DDPM steps) and batches of at most --train-batch: every measurement in
+    seconds, to check the code path on a CPU (benchmarks/gpu_check.py --cpu-smoke); the numbers mean nothing"""
+
+
+# --smoke: each network's widths as tests/conftest.py's tiny flags (a method takes the fields its Args has)
+SMOKE = {"d_model": 32, "n_heads": 4, "n_dit_blocks": 1, "n_res_blocks": 1, "n_groups": 4, "down_dims": (16, 32, 64),
+         "step_embed_dim": 32, "obs_embed_dim": 32, "embed_dim": 16, "hidden_dim": 32, "diffusion_steps": 5,
+         "extra_sample_steps": 2}
 
 
 def load_script(name):
@@ -76,17 +86,19 @@ def load_script(name):
 class Method:
     """One network at its script's defaults, for one configuration."""
 
-    def __init__(self, name, script, env_id, config, device):
+    def __init__(self, name, script, env_id, config, device, smoke=False, train_batch=256):
         self.name, self.script, self.device = name, script, device
         defaults = script.Args(env_id=env_id)
+        if smoke:
+            defaults = dataclasses.replace(defaults, **{k: v for k, v in SMOKE.items() if hasattr(defaults, k)})
         self.horizon, self.obs_steps = defaults.horizon, defaults.obs_steps
         delta = getattr(defaults, "action_space", "absolute") == "delta"
         self.obs_dim, self.action_dim = config["obs_dim"], config["delta_action_dim" if delta else "action_dim"]
         is_dbc = hasattr(defaults, "extra_sample_steps")
         self.default_steps = defaults.diffusion_steps
         self.extra_steps = defaults.extra_sample_steps if is_dbc else 0
-        self.equal_steps = config["diffusion_steps"]
-        self.batch_size = defaults.batch_size
+        self.equal_steps = min(config["diffusion_steps"], self.default_steps) if smoke else config["diffusion_steps"]
+        self.batch_size = min(defaults.batch_size, train_batch) if smoke else defaults.batch_size
         self.model = script.build_model(defaults, self.obs_dim, self.action_dim).to(device)
         self.params = sum(p.numel() for p in self.model.parameters())
         self.ddpm = {k: script.DDPM(k, device) for k in {self.default_steps, self.equal_steps}}
@@ -111,7 +123,9 @@ class Method:
         x0 = torch.randn(batch, self.horizon, self.action_dim, device=self.device)
         obs = torch.randn(batch, self.obs_steps, self.obs_dim, device=self.device)
         start = time.perf_counter()
-        loss = self.ddpm[self.default_steps].loss(self.model, x0, obs, self.generator)
+        noise = torch.randn(x0.shape, generator=self.generator, device=self.device)
+        k = torch.randint(0, self.default_steps, (batch,), generator=self.generator, device=self.device)
+        loss = self.ddpm[self.default_steps].loss(self.model, x0, obs, noise, k)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -177,7 +191,8 @@ if __name__ == "__main__":
                "repeats": args.repeats, "warmup": args.warmup, "eval_batch": args.eval_batch,
                "train_batch": args.train_batch, "configs": {}}
     for config in args.configs:
-        methods = [Method(name, scripts[per_config[config]], config, CONFIGS[config], device)
+        methods = [Method(name, scripts[per_config[config]], config, CONFIGS[config], device, args.smoke,
+                          args.train_batch)
                    for name, per_config in METHODS.items()]
         with torch.no_grad():
             b1_default = measure(methods, lambda m: m.infer(1, m.default_steps, m.extra_steps), args.repeats,

@@ -2,7 +2,8 @@
 # One run of the Push-T evidence grid (docs/results.md): a method or a Table 3 ablation, one seed, at the CPU
 # evidence budget of 30,000 steps, evaluated on Diffusion Policy's 50 test states every 3,000 steps (10
 # evaluations: MAX is the best of all 10), keeping every checkpoint so it can be re-evaluated under another
-# protocol. The networks and optimizers are the CPU recipes' (benchmarks/pusht_cpu_recipe*.sh).
+# protocol (benchmarks/pusht_protocols.py). The networks and optimizers are the CPU recipes'
+# (benchmarks/pusht_cpu_recipe*.sh).
 #
 #   bash benchmarks/pusht_evidence.sh dit1dlnet 0       # methods: dit1dlnet, unet, dbc
 #   bash benchmarks/pusht_evidence.sh only_dit 1        # ablations: only_dit, only_cnn, film_shift, single_residual,
@@ -16,7 +17,7 @@ if [ $# -lt 2 ]; then
 fi
 variant=$1 seed=$2
 shift 2
-budget=(--total-steps 30000 --eval-every 3000 --eval-states dp --keep-checkpoints --seed "$seed")
+budget=(--total-steps 30000 --eval-every 3000 --keep-checkpoints --seed "$seed")
 case "$variant" in
   dit1dlnet)       exec bash benchmarks/pusht_cpu_recipe.sh --exp-name evidence_dit1dlnet "${budget[@]}" "$@" ;;
   unet)            exec bash benchmarks/pusht_cpu_recipe_unet.sh --exp-name evidence_unet "${budget[@]}" "$@" ;;

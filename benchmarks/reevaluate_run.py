@@ -1,11 +1,12 @@
-"""Re-evaluate every kept checkpoint of a run (runs/<run>/checkpoint_<step>.pt, from --keep-checkpoints) under another
-evaluation protocol, e.g. Push-T's --eval-states gym or single, and collect the results as a run of their own.
+"""Re-evaluate every kept checkpoint of a run (runs/<run>/checkpoint_<step>.pt, from --keep-checkpoints) with other
+evaluation flags, e.g. more episodes or another --eval-seed, and collect the results as a run of their own. For
+Push-T's other initial states (gym-pusht's, CleanDiffuser's) use benchmarks/pusht_protocols.py.
 
 Each checkpoint goes through the script that trained it with --eval-only (its own evaluation code, no dataset
 needed). The evaluations land in runs/<env_id>__<exp_name>-<tag>__<seed>__<time>/eval.json, which
 benchmarks/results_table.py and plot_learning_curves.py read like any run.
 
-    python benchmarks/reevaluate_run.py runs/<run> --tag single --flags="--eval-states single --num-threads 1"
+    python benchmarks/reevaluate_run.py runs/<run> --tag ep100 --flags="--eval-episodes 100 --num-threads 1"
 """
 import glob
 import json
@@ -29,11 +30,11 @@ class Args:
     run: tyro.conf.Positional[str]
     """the run folder holding checkpoint_<step>.pt files"""
     tag: str
-    """added to the exp_name of the new run (e.g. the protocol: gym, single)"""
+    """added to the exp_name of the new run (e.g. ep100)"""
     script: Optional[str] = None
     """the script that trained the run (default: the one its checkpoints name)"""
     flags: str = ""
-    """flags for every --eval-only call, as one string: --flags="--eval-states single --num-threads 1\""""
+    """flags for every --eval-only call, as one string: --flags="--eval-episodes 100 --num-threads 1\""""
 
 
 if __name__ == "__main__":

@@ -3,18 +3,25 @@ evaluations (score and success rate separately), then mean ± standard deviation
 
 A run is a folder runs/<env_id>__<exp_name>__<seed>__<time>/ (or a copy under docs/runs/) holding eval.json; runs
 with the same env_id and exp_name are seeds of one method. LAST and MAX are recomputed here from the evaluations,
-not read from the summary the run wrote. Each group lists the SHA-256 of the data its seeds learned from (eval.json's
-`dataset`, recorded since 2026-12-15: `content_sha256`, the hash of the loaded arrays, where every seed recorded it
-(runs since 2026-12-17), else the file's `sha256`), and a warning says when the seeds of one method learned from
-different data. The content hash follows the demos: two regenerations of one dataset hash the same, though their
-files do not.
+not read from the summary the run wrote. Each group lists the data its seeds learned from (eval.json's `dataset`), by
+the strongest record that every seed of the group holds: `content_sha256`, the hash of the loaded arrays (it follows
+the demos: two regenerations of one dataset hash the same, though their files do not), else the file's `sha256`
+(older runs recorded these two hashes), else the path and the size in bytes (what runs record now;
+benchmarks/dataset_hash.py computes both hashes), else the path alone. A warning says when the seeds of one method
+learned from different data.
 
 Franka Kitchen runs (their evaluations carry p1..p7) get a second table, the paper's Table 2: LAST and MAX of
 p1..p4 (the score is (p1 + p2 + p3 + p4) / 4 and the success rate p4). A third table gives each run's speed where
 its evaluations record it: training steps/s (the final step over the training seconds, evaluations excluded), the
 median over evaluations of one chunk's inference time at batch 1, and the range of a whole evaluation's seconds.
 
+A folder that holds no eval.json (a grid's runs/) stands for the run folders in it: eval-only runs (`__eval`) are left
+out, and of several folders of one seed (a run started again) the one evaluated furthest counts. The runs that
+benchmarks/paper_grid.py names (exp_name: a script's stem or its CPU recipe's, plus _<ablation>) are also set out as
+the paper's Tables 1-3, beside the paper's numbers.
+
     python benchmarks/results_table.py                                   # every run kept under docs/runs/
+    python benchmarks/results_table.py runs                              # a grid's runs: Tables 1-3 vs the paper
     python benchmarks/results_table.py runs/pusht__evidence_* --out /tmp/results.json
 """
 import glob
@@ -51,6 +58,18 @@ def mean_std(values: list) -> tuple:
     return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else 0.0)
 
 
+DATASET_KINDS = ("content_sha256", "sha256", "bytes", "path")  # the strongest record first
+
+
+def dataset_labels(datasets: list) -> tuple:
+    """(kind, sorted distinct labels) of a group's dataset records, compared by the strongest kind every one holds:
+    one kind per group, never one seed's hash against another's size."""
+    kind = next((k for k in DATASET_KINDS if all(k in d for d in datasets)), "path")
+    if kind == "bytes":
+        return kind, sorted({f"{d['path']} ({d['bytes']} bytes)" for d in datasets})
+    return kind, sorted({d[kind] for d in datasets})
+
+
 def aggregate(runs: List[str], window: int = 10) -> dict:
     """{(env_id, exp_name): {"seeds": [...], "runs": [...], "protocols": [...], metric: (mean, std)}}"""
     groups = {}
@@ -76,9 +95,7 @@ def aggregate(runs: List[str], window: int = 10) -> dict:
             if metric.startswith(("last_", "max_")) and metric != "last_step":
                 group[metric] = mean_std([r[metric] for r in group["per_run"]])
         group["protocols"] = sorted(group["protocols"])
-        # one kind of hash per group: the content hash where every seed recorded it, else the file's
-        kind = "content_sha256" if all("content_sha256" in d for d in group["datasets"]) else "sha256"
-        group["datasets"] = sorted({d[kind] for d in group["datasets"]})
+        group["dataset_kind"], group["datasets"] = dataset_labels(group["datasets"])
     return groups
 
 
@@ -126,10 +143,84 @@ def speed_markdown(runs: List[str]) -> str:
     return "\n".join(lines) if len(lines) > 2 else ""
 
 
+def expand_runs(paths: List[str]) -> List[str]:
+    """The run folders the arguments name: a folder with an eval.json is one; any other folder gives the run folders
+    in it, without eval-only runs, and per (env_id, exp_name, seed) the one whose last evaluation is furthest."""
+    runs = []
+    for path in paths:
+        if os.path.isfile(os.path.join(path, "eval.json")):
+            runs.append(path)
+            continue
+        furthest = {}
+        for report in sorted(glob.glob(os.path.join(path, "*", "eval.json"))):
+            run = os.path.dirname(report)
+            parts = os.path.basename(run).split("__")
+            if len(parts) != 4:  # eval-only runs end in __eval; other folders are not runs
+                continue
+            try:
+                with open(report) as f:
+                    step = max(e["step"] for e in json.load(f)["evaluations"])
+            except (ValueError, KeyError, TypeError):
+                print(f"warning: {report} holds no evaluations; left out", file=sys.stderr)
+                continue
+            if tuple(parts[:3]) not in furthest or step >= furthest[tuple(parts[:3])][0]:
+                furthest[tuple(parts[:3])] = (step, run)
+        runs += sorted(run for _, run in furthest.values())
+    return runs
+
+
+def paper_markdown(groups: dict) -> str:
+    """Tables 1-3 of the paper, ours (mean ± std over seeds) beside the paper's (a mean over 3 seeds), for the groups
+    benchmarks/paper_grid.py names. Table 1: LAST and MAX score (Kitchen: (p1 + p2 + p3 + p4) / 4, Appendix A.2);
+    Table 2: MAX of p1..p4; Table 3: MAX score of each ablation, the Full model being Table 1's DiT1dLnet."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from paper_grid import (METHODS, PAPER_TABLE1, PAPER_TABLE2, PAPER_TABLE3, ROWS, TABLE3_ROWS, VARIANT_LABELS,
+                            classify)
+
+    placed = sorted(((classify(*key), key, g) for key, g in groups.items() if classify(*key)),
+                    key=lambda x: (list(ROWS).index(x[0][0]), list(METHODS).index(x[0][1]), x[1][1]))
+    if not placed:
+        return ""
+    cell = lambda g, m: f"{g[m][0]:.3f} ± {g[m][1]:.3f}"  # noqa: E731
+    seeds = lambda g: ", ".join(map(str, sorted(g["seeds"])))  # noqa: E731
+    out = ["Table 1: LAST and MAX score, mean ± std over seeds; the paper's LAST / MAX beside them", "",
+           "| task | method | exp_name | seeds | LAST | MAX | paper LAST / MAX |", "|---|---|---|---|---|---|---|"]
+    means = {}  # (method, recipe) -> {row: [(LAST, MAX)]}
+    for (row, method, variant, recipe), (env_id, exp_name), g in placed:
+        if variant == "full":
+            paper = PAPER_TABLE1[row][method]
+            out.append(f"| {row} | {METHODS[method]} | {exp_name} | {seeds(g)} | {cell(g, 'last_score')} | "
+                       f"{cell(g, 'max_score')} | {paper[0]:.3f} / {paper[1]:.3f} |")
+            means.setdefault((method, recipe), {}).setdefault(row, []).append((g["last_score"][0],
+                                                                               g["max_score"][0]))
+    for (method, recipe), rows in sorted(means.items(), key=lambda x: (list(METHODS).index(x[0][0]), x[0][1])):
+        ours = [statistics.fmean(v[i] for v in values) for values in rows.values() for i in (0, 1)]
+        paper = [statistics.fmean(PAPER_TABLE1[row][method][i] for row in rows) for i in (0, 1)]
+        out.append(f"| average of {len(rows)} of {len(ROWS)} tasks | {METHODS[method]} | {recipe} recipe | | "
+                   f"{statistics.fmean(ours[0::2]):.3f} | {statistics.fmean(ours[1::2]):.3f} | "
+                   f"{paper[0]:.3f} / {paper[1]:.3f} |")
+    kitchen = [(c, k, g) for c, k, g in placed if c[0] == "relay-kitchen" and c[2] == "full" and "max_p1" in g]
+    if kitchen:
+        out += ["", "Table 2 (Kitchen): MAX of p1..p4, mean ± std over seeds; the paper's in brackets", "",
+                "| method | env_id | exp_name | seeds | p1 | p2 | p3 | p4 |", "|---|---|---|---|---|---|---|---|"]
+        for (_, method, _, _), (env_id, exp_name), g in kitchen:
+            out.append(f"| {METHODS[method]} | {env_id} | {exp_name} | {seeds(g)} | " + " | ".join(
+                f"{cell(g, f'max_p{i}')} ({PAPER_TABLE2[method][i - 1]:.3f})" for i in range(1, 5)) + " |")
+    if any(c[2] != "full" for c, _, _ in placed):  # Table 3, where there is an ablation to set beside the full model
+        ablations = sorted([(c, k, g) for c, k, g in placed if c[1] == "dit1dlnet" and c[0] in TABLE3_ROWS],
+                           key=lambda x: (list(VARIANT_LABELS).index(x[0][2]), TABLE3_ROWS.index(x[0][0]), x[1][1]))
+        out += ["", "Table 3: MAX score of each DiT1dLnet variant, mean ± std over seeds; the paper's beside it", "",
+                "| variant | task | exp_name | seeds | MAX | paper MAX |", "|---|---|---|---|---|---|"]
+        for (row, _, variant, _), (env_id, exp_name), g in ablations:
+            out.append(f"| {VARIANT_LABELS[variant]} | {row} | {exp_name} | {seeds(g)} | {cell(g, 'max_score')} | "
+                       f"{PAPER_TABLE3[variant][row]:.3f} |")
+    return "\n".join(out)
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     runs = args.runs or sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "docs", "runs", "*")))
-    runs = [r for r in runs if os.path.isfile(os.path.join(r, "eval.json"))]
+    runs = expand_runs(runs)
     if not runs:
         print("error: no run folder with an eval.json given (or under docs/runs/)", file=sys.stderr)
         raise SystemExit(2)
@@ -140,15 +231,20 @@ if __name__ == "__main__":
         raise SystemExit(2)
     for (env_id, exp_name), g in sorted(groups.items()):
         if len(g["datasets"]) > 1:
+            named = {"content_sha256": "SHA-256", "sha256": "SHA-256", "bytes": "path and size", "path": "path"}
+            labels = [s[:12] if g["dataset_kind"].endswith("sha256") else s for s in g["datasets"]]
+            note = {"sha256": " (the files' hashes: regenerations of the same demos differ there)",
+                    "bytes": " (by path and size: benchmarks/dataset_hash.py tells whether the bytes differ)",
+                    "path": " (by path alone: the seeds' records share no hash and no size)"}.get(g["dataset_kind"], "")
             print(f"warning: the seeds of {env_id} {exp_name} learned from {len(g['datasets'])} different datasets "
-                  f"(SHA-256 {', '.join(s[:12] for s in g['datasets'])}); their mean mixes them (where a seed "
-                  f"predates 2026-12-17 the files' hashes are compared, and those differ between regenerations of the "
-                  f"same demos)", file=sys.stderr)
+                  f"({named[g['dataset_kind']]} {', '.join(labels)}); their mean mixes them{note}", file=sys.stderr)
     print(markdown(groups))
     if p_markdown(groups):
         print("\n" + p_markdown(groups))
     if speed_markdown(runs):
         print("\n" + speed_markdown(runs))
+    if paper_markdown(groups):
+        print("\n" + paper_markdown(groups))
     if args.out:
         with open(args.out, "w") as f:
             json.dump([{"env_id": k[0], "exp_name": k[1], **v} for k, v in sorted(groups.items())], f, indent=2)

@@ -24,9 +24,11 @@ PUSHT = ["dit1dlnet_pusht.py", "diffusion_policy_unet.py", "diffusion_bc.py"]
 DIT_UNET = ["dit1dlnet_pusht.py", "diffusion_policy_unet.py"]  # lines DiffusionBC's one-action window changes
 ROBOMIMIC = ["dit1dlnet_robomimic.py", "diffusion_policy_unet_robomimic.py", "diffusion_bc_robomimic.py"]
 KITCHEN = ["dit1dlnet_kitchen.py", "diffusion_policy_unet_kitchen.py", "diffusion_bc_kitchen.py"]
+PROTOCOLS = ["benchmarks/pusht_protocols.py"]  # Push-T's gym and single initial states, outside the scripts
 FAST = ["tests/test_reference_values.py", "tests/test_pusht_units.py", "tests/test_baselines_units.py"]
 LEARN = ["tests/test_learning.py"]
 EMA = ["tests/test_runs.py::test_ema_and_learning_rate_schedule_step_by_step"]
+METRICS = ["tests/test_metrics.py"]
 
 # (what breaks, scripts that must hold the line (every other script holding it gets the same bug), old line, new
 # line, tests to run)
@@ -82,8 +84,8 @@ MUTANTS = [
      "return mean + self.variance[k].sqrt() * noise if k > 0 else mean",
      "return mean + self.variance[k].sqrt() * noise", FAST),
     ("loss regresses x0 instead of the noise", PUSHT,
-     "return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs), noise)",
-     "return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs), x0)", LEARN),
+     "return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs).float(), noise)",
+     "return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs).float(), x0)", LEARN),
     ("normalizer maps to [0, 2] instead of [-1, 1]", PUSHT,
      "offset = torch.where(constant, -low, -1.0 - scale * low)", "offset = torch.where(constant, -low, -scale * low)",
      FAST),
@@ -91,9 +93,9 @@ MUTANTS = [
                                                            "diffusion_bc.py"],
      "return np.array(agent + block + [rs.randn() * 2 * np.pi - np.pi], dtype=np.float64)",
      "return np.array(agent + block + [rs.uniform(-np.pi, np.pi)], dtype=np.float64)", FAST),
-    ("single-state protocol seeded by --eval-seed, not the training seed", PUSHT,
-     "return np.repeat(cleandiffuser_initial_state(args.seed)[None], args.eval_episodes, axis=0)",
-     "return np.repeat(cleandiffuser_initial_state(args.eval_seed)[None], args.eval_episodes, axis=0)", FAST),
+    ("single-state protocol seeded by --eval-seed, not the training seed", PROTOCOLS,
+     "state = script.dp_initial_state(cleandiffuser_env_seed(args.seed))",
+     "state = script.dp_initial_state(cleandiffuser_env_seed(args.eval_seed))", FAST),
     ("episodes not reset to their drawn initial states", PUSHT,
      'state[i] = envs.envs[i].reset(options={"reset_to_state": states[first + i]})[0]', "pass", FAST),
     ("DiffusionBC executes the oldest prediction", ["diffusion_bc.py"],
@@ -103,10 +105,37 @@ MUTANTS = [
      "return np.concatenate([matrix[..., :, 0], matrix[..., :, 1]], axis=-1)",
      "return np.concatenate([matrix[..., 0, :], matrix[..., 1, :]], axis=-1)", ["tests/test_robomimic.py"]),
     ("robomimic: a solved task does not end the episode", ROBOMIMIC,
-     "            success[i] = done[i] = True", "            success[i] = True", ["tests/test_robomimic.py"]),
+     "            success[i] = done[i] = True", "            success[i] = True", METRICS),
     ("DiffusionBC on robomimic defaults to absolute actions", ["diffusion_bc_robomimic.py"],
      'action_space: Literal["delta", "absolute"] = "delta"', 'action_space: Literal["delta", "absolute"] = "absolute"',
      ["tests/test_robomimic_baselines.py"]),
+    ("Push-T episode score is the last step's, not the best step's", PUSHT,
+     "best[live] = np.maximum(best[live], reward[live])", "best[live] = reward[live]", METRICS),
+    ("Push-T success also counts the time limit", PUSHT,
+     "success[live] |= terminated[live]  # gym-pusht terminates exactly when coverage > 0.95",
+     "success[live] |= terminated[live] | truncated[live]  # gym-pusht terminates exactly when coverage > 0.95",
+     METRICS),
+    ("Push-T history starts with zeros, not the repeated first observation", PUSHT,
+     "history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (N, To, Do)",
+     "history = np.concatenate([np.zeros_like(obs[:, None]).repeat(args.obs_steps - 1, 1), obs[:, None]], 1)",
+     METRICS),
+    ("robomimic and Kitchen history starts with zeros", ROBOMIMIC + KITCHEN,
+     "history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (n, To, Do)",
+     "history = np.concatenate([np.zeros_like(obs[:, None]).repeat(args.obs_steps - 1, 1), obs[:, None]], 1)",
+     METRICS),
+    ("robomimic success rate averages the scores of the last round only", ROBOMIMIC,
+     '"score": float(np.mean(scores)), "success_rate": float(np.mean(successes)),',
+     '"score": float(np.mean(scores)), "success_rate": float(np.mean(successes[-num_envs:])),', METRICS),
+    ("Kitchen p_i count a repeated task twice", KITCHEN,
+     "counts = np.array([len(set(t)) for t in tasks])", "counts = np.array([len(t) for t in tasks])", METRICS),
+    ("Kitchen score averages p1..p3, not p1..p4", KITCHEN,
+     'return {**p, "score": (p["p1"] + p["p2"] + p["p3"] + p["p4"]) / 4,',
+     'return {**p, "score": (p["p1"] + p["p2"] + p["p3"]) / 3,', METRICS),
+    ("Kitchen episodes end after 6 tasks, not 7", KITCHEN,
+     "if len(set(tasks[i])) == len(ALL_TASKS):", "if len(set(tasks[i])) >= len(ALL_TASKS) - 1:", METRICS),
+    ("Kitchen tasks / 7 counts the episodes with 4 tasks", KITCHEN,
+     '"tasks_over_7": float(np.mean(counts / len(ALL_TASKS)))}', '"tasks_over_7": float(np.mean(counts >= 4))}',
+     METRICS),
 ]
 
 
@@ -145,7 +174,7 @@ def main():
         for i in chosen:
             what, scripts, old, new, tests = MUTANTS[i - 1]
             # every script that holds the line: the named ones must, and their twins get the same bug
-            targets = [t for t in PUSHT + ROBOMIMIC + KITCHEN if (root / t).read_text().count(old) == 1]
+            targets = [t for t in PUSHT + ROBOMIMIC + KITCHEN + PROTOCOLS if (root / t).read_text().count(old) == 1]
             if not set(scripts) <= set(targets):
                 sys.exit(f"mutant {i}: the line is not in {', '.join(sorted(set(scripts) - set(targets)))} "
                          f"exactly once: {old}")

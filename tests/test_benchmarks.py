@@ -1,12 +1,18 @@
-"""Smoke runs of the benchmark tooling: the side-by-side size/latency script and the learning-curve plot."""
+"""Runs of the benchmark tooling: the side-by-side size/latency script, the plots, the results table, the Push-T
+protocol re-evaluation and the dataset hash, and the generator diagnostics under scripts/."""
+import hashlib
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
-from conftest import REPO
+from conftest import (REPO, assert_clean_error, assert_same_pusht_scores, content_sha256, load_script, only_run_dir,
+                      run_script)
 
 
 def test_model_size_latency_smoke(tmp_path):
@@ -118,6 +124,35 @@ def test_results_table_lists_the_datasets_and_warns_when_seeds_learned_from_diff
     (Path(folders[2]) / "eval.json").write_text(json.dumps(report))
     proc = subprocess.run(command + [folders[0], folders[2]], capture_output=True, text=True, timeout=120)
     assert json.loads(out.read_text())[0]["datasets"] == ["a" * 64] and "warning" not in proc.stderr
+    # runs now record the path and the size in bytes: those two decide, between seeds that all record them...
+    for folder, (path, size) in zip(folders, (("/data/low_dim_v15.hdf5", 100), ("/data/low_dim_v15.hdf5", 100),
+                                               ("/data/low_dim_v15.hdf5", 101))):
+        report = json.loads((Path(folder) / "eval.json").read_text())
+        report["dataset"] = {"path": path, "bytes": size, "episodes": 200, "frames": 40240, "windows": 40240}
+        (Path(folder) / "eval.json").write_text(json.dumps(report))
+    proc = subprocess.run(command + folders[:2], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    table = json.loads(out.read_text())[0]
+    assert table["datasets"] == ["/data/low_dim_v15.hdf5 (100 bytes)"] and table["dataset_kind"] == "bytes"
+    assert "warning" not in proc.stderr
+    proc = subprocess.run(command + folders, capture_output=True, text=True, timeout=120)
+    assert json.loads(out.read_text())[0]["datasets"] == ["/data/low_dim_v15.hdf5 (100 bytes)",
+                                                          "/data/low_dim_v15.hdf5 (101 bytes)"]
+    assert "learned from 2 different datasets (path and size /data/low_dim_v15.hdf5 (100 bytes), " \
+        "/data/low_dim_v15.hdf5 (101 bytes))" in proc.stderr
+    # ...and beside a seed that recorded a hash and no size, the path alone
+    old = {"path": "/data/low_dim_v15.hdf5", "sha256": "a" * 64, "episodes": 200, "frames": 40240, "windows": 40240}
+    (Path(folders[2]) / "eval.json").write_text(json.dumps({"dataset": old, "evaluations": [
+        {"step": 10, "score": 0.5, "success_rate": 0.5}]}))
+    proc = subprocess.run(command + [folders[0], folders[2]], capture_output=True, text=True, timeout=120)
+    table = json.loads(out.read_text())[0]
+    assert table["datasets"] == ["/data/low_dim_v15.hdf5"] and table["dataset_kind"] == "path"
+    assert "warning" not in proc.stderr
+    (Path(folders[2]) / "eval.json").write_text(json.dumps({"dataset": {**old, "path": "/other/low_dim_v15.hdf5"},
+                                                            "evaluations": [{"step": 10, "score": 0.5,
+                                                                             "success_rate": 0.5}]}))
+    proc = subprocess.run(command + [folders[0], folders[2]], capture_output=True, text=True, timeout=120)
+    assert "learned from 2 different datasets (path /data/low_dim_v15.hdf5, /other/low_dim_v15.hdf5)" in proc.stderr
 
 
 def test_results_table_gives_kitchen_runs_the_p_table(tmp_path):
@@ -200,7 +235,7 @@ def test_robomimic_demo_stats_against_analytic_motions(tmp_path):
         f.create_dataset("mask/better", data=np.array([b"demo_0", b"demo_1"]))
         f.create_dataset("mask/worse", data=np.array([b"demo_2"]))
     out = tmp_path / "stats.json"
-    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "robomimic_demo_stats.py"), str(path),
+    proc = subprocess.run([sys.executable, str(REPO / "scripts" / "robomimic_demo_stats.py"), str(path),
                            "--out", str(out)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     stats = json.loads(out.read_text())[str(path)]
@@ -212,6 +247,107 @@ def test_robomimic_demo_stats_against_analytic_motions(tmp_path):
     assert abs(stats["better"]["idle_mean"] - 1 / 19) < 1e-12
     # worse: 10 of its 19 steps hold still
     assert abs(stats["worse"]["idle_mean"] - 10 / 19) < 1e-12
-    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "robomimic_demo_stats.py"),
+    proc = subprocess.run([sys.executable, str(REPO / "scripts" / "robomimic_demo_stats.py"),
                            str(tmp_path / "missing.hdf5")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and proc.stderr.startswith("error:")
+
+
+# -------------------------------------------------------------------------------------------- Push-T protocols
+def test_pusht_protocols_reevaluates_every_checkpoint_of_a_run_as_a_run_of_its_own(pusht_zarr, tmp_path):
+    """A run folder with checkpoint_2.pt, checkpoint_4.pt and checkpoint.pt (step 4 again): one evaluation per step,
+    from gym-pusht's states for the run's own evaluation seeds, by the script's evaluate (the same scores as the
+    tool's functions called here), in a run folder that results_table.py reads as a group of its own."""
+    proc = run_script("dit1dlnet_pusht", ["--dataset-path", pusht_zarr, "--seed", "3", "--save-model",
+                                          "--keep-checkpoints"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    run_dir = only_run_dir(tmp_path)
+    work = tmp_path / "protocols"
+    work.mkdir()
+    tool = REPO / "benchmarks" / "pusht_protocols.py"
+    proc = subprocess.run([sys.executable, str(tool), str(run_dir), "--protocol", "gym", "--num-threads", "1"],
+                          cwd=work, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = only_run_dir(work)
+    assert out.name.startswith("pusht__dit1dlnet_pusht-gym__3__")
+    report = json.loads((out / "eval.json").read_text())
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert report["dataset"] == ckpt["dataset"] and report["source_run"] == run_dir.name
+    assert report["protocol"] == "gym" and [e["step"] for e in report["evaluations"]] == [2, 4]
+    protocols = load_script("pusht_protocols", tool)
+    pusht = protocols.load_script("dit1dlnet_pusht.py")
+    flags = protocols.Args(str(run_dir), "gym", num_threads=1)
+    for evaluation in report["evaluations"]:
+        assert evaluation["eval_states"] == "gym" and evaluation["seeds"] == [100000, 100001]
+        np.testing.assert_array_equal(evaluation["initial_states"],
+                                      [protocols.gym_initial_state(seed) for seed in (100000, 100001)])
+        path = run_dir / f"checkpoint_{evaluation['step']}.pt"
+        again = protocols.evaluate_checkpoint(pusht, torch.load(path, weights_only=False), str(path), flags)
+        assert_same_pusht_scores(again["scores"], evaluation["scores"])
+        assert again["successes"] == evaluation["successes"]
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "results_table.py"), str(run_dir), str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "| pusht | dit1dlnet_pusht | 3 | dp |" in proc.stdout
+    assert "| pusht | dit1dlnet_pusht-gym | 3 | gym |" in proc.stdout
+    # a folder without checkpoints, or another family's checkpoint, is one error line
+    proc = subprocess.run([sys.executable, str(tool), str(work), "--protocol", "single"], capture_output=True,
+                          text=True, timeout=120)
+    assert_clean_error(proc, "holds no checkpoint_<step>.pt or checkpoint.pt")
+    torch.save({**ckpt, "script": "dit1dlnet_robomimic.py"}, tmp_path / "robomimic.pt")
+    proc = subprocess.run([sys.executable, str(tool), str(tmp_path / "robomimic.pt"), "--protocol", "single"],
+                          capture_output=True, text=True, timeout=120)
+    assert_clean_error(proc, "written by dit1dlnet_robomimic.py, not by a Push-T script")
+
+
+# ------------------------------------------------------------------------------------------------- dataset hash
+def test_dataset_hash_names_the_bytes_not_the_place(tmp_path):
+    """A file's hash is the SHA-256 of its bytes (hashlib); a folder's (a zarr store) follows every file's bytes and
+    name, and not where the folder lies."""
+    tool = REPO / "benchmarks" / "dataset_hash.py"
+    (tmp_path / "a.bin").write_bytes(b"push-t" * 1000)
+    proc = subprocess.run([sys.executable, str(tool), str(tmp_path / "a.bin")], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout) == {"path": str((tmp_path / "a.bin").resolve()),
+                                       "sha256": hashlib.sha256(b"push-t" * 1000).hexdigest()}
+    sha256 = load_script("dataset_hash", tool).file_sha256
+    store = tmp_path / "store.zarr"
+    (store / "data" / "action").mkdir(parents=True)
+    (store / "data" / "action" / "0.0").write_bytes(bytes(range(256)))
+    (store / ".zgroup").write_text('{"zarr_format": 2}')
+    original = sha256(str(store))
+    copy = tmp_path / "elsewhere" / "copy.zarr"
+    shutil.copytree(store, copy)
+    assert sha256(str(copy)) == original
+    (copy / "data" / "action" / "0.0").write_bytes(bytes(range(255)) + b"\x00")  # one byte changed
+    assert sha256(str(copy)) != original
+    shutil.rmtree(copy)
+    shutil.copytree(store, copy)
+    (copy / "data" / "action" / "0.0").rename(copy / "data" / "action" / "1.0")  # same bytes, another chunk
+    assert sha256(str(copy)) != original
+    shutil.rmtree(copy)
+    shutil.copytree(store, copy)
+    (copy / ".zgroup").write_text('{"zarr_format": 3}')  # zarr's hidden metadata files count too
+    assert sha256(str(copy)) != original
+
+
+def test_dataset_hash_content_is_the_hash_of_the_arrays_the_script_trains_on(small_zarr):
+    """--content: keypoint observations (state_to_obs is pinned against the dataset's own keypoints in
+    test_pusht_units), actions, episode ends and the training episodes, read here with zarr itself; another
+    --max-train-episodes selects other episodes and hashes differently."""
+    import zarr
+
+    command = [sys.executable, str(REPO / "benchmarks" / "dataset_hash.py"), small_zarr, "--content",
+               "dit1dlnet_pusht.py"]
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    store = zarr.open(small_zarr, mode="r")
+    ends = store["meta/episode_ends"][:]
+    obs = load_script("dit1dlnet_pusht").state_to_obs(store["data/state"][:], "keypoints")
+    assert report["content_sha256"] == content_sha256(
+        [obs, store["data/action"][:].astype(np.float32), ends.astype(np.int64), np.arange(len(ends))])
+    proc = subprocess.run(command + ["--flags=--max-train-episodes 2"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["content_sha256"] != report["content_sha256"]
+    assert json.loads(proc.stdout)["sha256"] == report["sha256"]

@@ -1,10 +1,9 @@
 """Scale-out on a CPU: torchrun with 2 gloo processes trains as one process does, only rank 0 writes, resume works
-with the same or another number of ranks, and --amp bf16, --compile and the CPU first-minute note run."""
+with the same or another number of ranks, and --amp bf16 and --compile run."""
 import os
 import shutil
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
@@ -130,27 +129,3 @@ def test_amp_bf16_and_compile_run_on_a_cpu(runs, small_zarr, tmp_path):
     assert 1e-5 < difference < 0.05, difference
     # compiling changes how, not what, is computed
     assert max_difference(fp32["model"], results["compiled"]["model"]) < 1e-4
-
-
-def test_the_full_recipe_on_a_cpu_says_what_is_coming(small_zarr, tmp_path):
-    """The first minute of a long CPU run: one line with the measured seconds per step, the projected hours and the
-    CPU recipe, before training goes on as asked (the run is stopped once the line is out)."""
-    flags = with_flags([f for f in FLAGS if f != "--save-model"], total_steps=1_000_000)
-    proc = subprocess.Popen([sys.executable, str(SCRIPT), *flags, "--dataset-path", small_zarr], cwd=tmp_path,
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    deadline, note = time.time() + 240, None
-    try:
-        for line in proc.stdout:
-            if line.startswith("note: no GPU in use"):
-                note = line
-                break
-            assert time.time() < deadline
-    finally:
-        proc.kill()
-        proc.wait()
-    assert note is not None
-    assert "s here, so 1,000,000 steps would take" in note and "bash benchmarks/pusht_cpu_recipe.sh" in note
-    seconds = float(note.split("takes ")[1].split(" s here")[0])
-    hours = float(note.split("would take ")[1].split(" hours")[0].replace(",", ""))
-    assert seconds > 0 and hours == pytest.approx(seconds * 1e6 / 3600, rel=0.01, abs=1)

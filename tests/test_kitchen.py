@@ -1,8 +1,7 @@
 """Franka Kitchen: the scripted expert's dataset in the Minari layout (the generator, --validate, Minari itself reads
 it), the action conversions against MuJoCo's own servo targets, the evaluation workers driven by the expert's joint
-targets, p_i from known task lists, the loader's checks, and tiny train/save/resume/eval-only runs of each kitchen
-script."""
-import hashlib
+targets, p_i and tasks / 7 from known task lists, the loader's checks and lookup order, and tiny
+train/save/resume/eval-only runs of each kitchen script."""
 import json
 import os
 import shutil
@@ -16,8 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, content_sha256, load_script,
-                      make_importable, only_run_dir, run_script)
+from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, make_importable,
+                      only_run_dir, run_script)
 
 SCRIPT = "dit1dlnet_kitchen"
 KITCHEN_SCRIPTS = (SCRIPT, "diffusion_policy_unet_kitchen", "diffusion_bc_kitchen")
@@ -188,6 +187,17 @@ def test_p_i_and_the_score_from_known_task_lists(kit):
     assert np.mean([min(len(t), 4) / 4 for t in tasks]) == pytest.approx(metrics["score"])
 
 
+def test_tasks_over_7_from_known_task_lists(kit):
+    """Diffusion Policy's metric beside the paper's score: the mean over episodes of distinct completed tasks / 7.
+    A task reported twice counts once, in it and in p_i."""
+    tasks = [[], ["kettle"], ["microwave", "kettle", "microwave"], list(kit.ALL_TASKS),
+             ["microwave", "kettle", "light switch"]]
+    metrics = kit.task_metrics(tasks)
+    assert metrics["tasks_over_7"] == pytest.approx((0 + 1 + 2 + 7 + 3) / 7 / 5)  # 13/35
+    assert [metrics[f"p{i}"] for i in range(1, 8)] == [0.8, 0.6, 0.4, 0.2, 0.2, 0.2, 0.2]
+    assert metrics["score"] == pytest.approx((0.8 + 0.6 + 0.4 + 0.2) / 4)  # 0.5: the two metrics differ
+
+
 def test_a_simulator_error_ends_its_episode_with_the_tasks_it_had(kit):
     seeds = [100000, 100001]
     obs, done, tasks, errors = np.zeros((2, 3), dtype=np.float32), np.zeros(2, dtype=bool), [[], ["kettle"]], {}
@@ -280,6 +290,28 @@ def test_an_official_dataset_in_the_minari_folder_is_found(kit, dataset, tmp_pat
     assert kit.locate_dataset(args) == str(official / "data" / "main_data.hdf5")
 
 
+def test_an_official_dataset_wins_over_a_generated_one(kit, tmp_path, monkeypatch):
+    """Where both are found, the official D4RL/kitchen/<name>-v2 is used: from $MINARI_DATASETS_PATH, else from
+    ~/.minari/datasets; the generated set is used only without an official one."""
+    def touch(folder: Path) -> str:
+        (folder / "data").mkdir(parents=True)
+        (folder / "data" / "main_data.hdf5").write_bytes(b"")
+        return str(folder / "data" / "main_data.hdf5")
+
+    generated = touch(tmp_path / "data" / "minari" / "dit1dlnet" / "kitchen-complete-v0")
+    in_env = touch(tmp_path / "minari_env" / "D4RL" / "kitchen" / "complete-v2")
+    in_home = touch(tmp_path / "home" / ".minari" / "datasets" / "D4RL" / "kitchen" / "complete-v2")
+    monkeypatch.setattr(kit, "data_roots", lambda: [tmp_path / "data"])
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    args = kit.Args(env_id="kitchen-complete")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari_env"))
+    assert kit.locate_dataset(args) == in_env
+    monkeypatch.delenv("MINARI_DATASETS_PATH")
+    assert kit.locate_dataset(args) == in_home
+    shutil.rmtree(tmp_path / "home" / ".minari")
+    assert kit.locate_dataset(args) == generated
+
+
 # ------------------------------------------------------------------------------------------------------------ runs
 @each_script
 def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, dataset, tmp_path):
@@ -287,6 +319,8 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, 
     proc = run(flags + ["--keep-checkpoints"], cwd=tmp_path, script=script)
     assert proc.returncode == 0, proc.stderr
     assert f"{NETWORK_NAME[script]}: " in proc.stdout and "(obs 2x59, action 9, " in proc.stdout
+    hdf5 = dataset / "data" / "main_data.hdf5"
+    assert f"dataset: {hdf5.resolve()}: 2 episodes, " in proc.stdout  # the path of the dataset used
     assert "summary: LAST score=" in proc.stdout
     run_dir = only_run_dir(tmp_path)
     assert run_dir.name.startswith(f"kitchen-complete__{script}__5__")
@@ -296,6 +330,7 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, 
         assert evaluation["seeds"] == [100000] and len(evaluation["tasks"]) == 1 and evaluation["errors"] == {}
         n = len(evaluation["tasks"][0])
         assert evaluation["p1"] == float(n >= 1) and evaluation["score"] == min(n, 4) / 4
+        assert evaluation["tasks_over_7"] == pytest.approx(n / 7)
         assert evaluation["success_rate"] == evaluation["p4"]
     final = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert final["step"] == 4 and final["env_args"]["env_name"] == "FrankaKitchen-v1"
@@ -310,13 +345,11 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, 
         fitted = kit.Normalizer.fit(torch.as_tensor(data[key][np.unique(windows)]))
         assert torch.equal(final["normalizer"][key]["low"], fitted.low)
         assert torch.equal(final["normalizer"][key]["high"], fitted.high)
-    # the run names the file it learned from, in eval.json and the checkpoint: absolute path, the SHA-256 of its
-    # bytes (hashlib here), and the episodes, frames and windows used
-    hdf5 = dataset / "data" / "main_data.hdf5"
+    # the run names the file it learned from, in eval.json and the checkpoint: absolute path, its size in bytes, and
+    # the episodes, frames and windows used
     assert report["dataset"] == final["dataset"] == {
-        "path": str(hdf5.resolve()), "sha256": hashlib.sha256(hdf5.read_bytes()).hexdigest(),
-        "episodes": 2, "frames": len(np.unique(windows)), "windows": len(windows),
-        "content_sha256": content_sha256([data["obs"], data["action"], data["episode_ends"], np.arange(2)])}
+        "path": str(hdf5.resolve()), "bytes": hdf5.stat().st_size,
+        "episodes": 2, "frames": len(np.unique(windows)), "windows": len(windows)}
     # "interrupt" at step 2: resume from that checkpoint and finish the run
     middle = tmp_path / "interrupted_at_2.pt"
     shutil.copyfile(run_dir / "checkpoint_2.pt", middle)

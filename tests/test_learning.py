@@ -39,15 +39,20 @@ def test_network_learns_a_deterministic_policy(name):
     generator = torch.Generator().manual_seed(0)
     held_out_obs, held_out_actions = task(256, args.horizon, torch.Generator().manual_seed(1))
 
+    def noisy_loss(actions, obs, generator):  # eps ~ N(0, I) and k uniform on 0..K-1, as the training loop draws
+        noise = torch.randn(actions.shape, generator=generator)
+        k = torch.randint(0, 5, (len(actions),), generator=generator)
+        return ddpm.loss(model, actions, obs, noise, k)
+
     def held_out_loss():
         with torch.no_grad():
-            return ddpm.loss(model, held_out_actions, held_out_obs, torch.Generator().manual_seed(2)).item()
+            return noisy_loss(held_out_actions, held_out_obs, torch.Generator().manual_seed(2)).item()
 
     start = held_out_loss()
     model.train()
     for _ in range(400):
         obs, actions = task(64, args.horizon, generator)
-        loss = ddpm.loss(model, actions, obs, generator)
+        loss = noisy_loss(actions, obs, generator)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

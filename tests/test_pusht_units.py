@@ -1,13 +1,16 @@
 """Unit tests of dit1dlnet_pusht.py: data windows, normalizer, network, DDPM, keypoints and simulator replay."""
-import hashlib
-import shutil
-
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from conftest import needs_real_pusht
+from conftest import REPO, load_script, needs_real_pusht
+
+
+@pytest.fixture(scope="module")
+def set_pusht_state():
+    """The exact state setter of benchmarks/pusht_protocols.py (the block's angle before its position)."""
+    return load_script("pusht_protocols", REPO / "benchmarks" / "pusht_protocols.py").set_pusht_state
 
 
 # ---------------------------------------------------------------------------------------------------------- data
@@ -42,32 +45,17 @@ def test_select_episodes(pusht):
     np.testing.assert_array_equal(subset, pusht.select_episodes(ends, 90, 0))  # seeded
 
 
-def test_dataset_identity_names_the_bytes_not_the_place(pusht, tmp_path):
-    """A file's identity is the SHA-256 of its bytes (hashlib); a folder's (a zarr store) follows every file's
-    bytes and name, and not where the folder lies."""
+def test_dataset_identity_is_the_path_and_the_size(pusht, tmp_path):
+    """A run records which data it learned from cheaply: the absolute path and the size in bytes, of every file for
+    a folder such as a zarr store, hidden metadata files included (benchmarks/dataset_hash.py hashes the bytes)."""
     (tmp_path / "a.bin").write_bytes(b"push-t" * 1000)
-    single = pusht.dataset_identity(str(tmp_path / "a.bin"))
-    assert single == {"path": str((tmp_path / "a.bin").resolve()),
-                      "sha256": hashlib.sha256(b"push-t" * 1000).hexdigest()}
+    assert pusht.dataset_identity(str(tmp_path / "a.bin")) == {"path": str((tmp_path / "a.bin").resolve()),
+                                                               "bytes": 6000}
     store = tmp_path / "store.zarr"
     (store / "data" / "action").mkdir(parents=True)
     (store / "data" / "action" / "0.0").write_bytes(bytes(range(256)))
     (store / ".zgroup").write_text('{"zarr_format": 2}')
-    original = pusht.dataset_identity(str(store))
-    assert original["path"] == str(store.resolve())
-    copy = tmp_path / "elsewhere" / "copy.zarr"
-    shutil.copytree(store, copy)
-    assert pusht.dataset_identity(str(copy))["sha256"] == original["sha256"]
-    (copy / "data" / "action" / "0.0").write_bytes(bytes(range(255)) + b"\x00")  # one byte changed
-    assert pusht.dataset_identity(str(copy))["sha256"] != original["sha256"]
-    shutil.rmtree(copy)
-    shutil.copytree(store, copy)
-    (copy / "data" / "action" / "0.0").rename(copy / "data" / "action" / "1.0")  # same bytes, another chunk
-    assert pusht.dataset_identity(str(copy))["sha256"] != original["sha256"]
-    shutil.rmtree(copy)
-    shutil.copytree(store, copy)
-    (copy / ".zgroup").write_text('{"zarr_format": 3}')  # zarr's hidden metadata files count too
-    assert pusht.dataset_identity(str(copy))["sha256"] != original["sha256"]
+    assert pusht.dataset_identity(str(store)) == {"path": str(store.resolve()), "bytes": 256 + 18}
 
 
 def test_normalizer_round_trip(pusht):
@@ -180,13 +168,13 @@ def test_keypoints_match_dataset(pusht, pusht_zarr):
 
 
 @needs_real_pusht  # the generated fixture's keypoints come from block_keypoints itself, so it would prove nothing
-def test_env_observation_matches_dataset_frame(pusht, pusht_zarr):
+def test_env_observation_matches_dataset_frame(pusht, pusht_zarr, set_pusht_state):
     """Put the simulator in a recorded state: its observation, through state_to_obs, is the recorded one."""
     data = pusht.load_pusht_zarr(pusht_zarr)
     env = pusht.make_env(300)().unwrapped
     env.reset(seed=0)
     for frame in (5, len(data["state"]) // 2):
-        pusht.set_pusht_state(env, data["state"][frame].astype(np.float64))
+        set_pusht_state(env, data["state"][frame].astype(np.float64))
         obs = pusht.state_to_obs(env.get_obs()[None], "keypoints")[0]
         np.testing.assert_allclose(obs[:18], data["keypoint"][frame].reshape(18), atol=0.05)
         np.testing.assert_allclose(obs[18:], data["state"][frame, :2], atol=1e-3)
@@ -194,7 +182,7 @@ def test_env_observation_matches_dataset_frame(pusht, pusht_zarr):
 
 
 @pytest.mark.parametrize("episode", [0, 1, 100])
-def test_replay_reproduces_recorded_states(pusht, pusht_zarr, episode):
+def test_replay_reproduces_recorded_states(pusht, pusht_zarr, set_pusht_state, episode):
     data = pusht.load_pusht_zarr(pusht_zarr)
     ends = data["episode_ends"]
     episode = min(episode, len(ends) - 1)
@@ -202,7 +190,7 @@ def test_replay_reproduces_recorded_states(pusht, pusht_zarr, episode):
     states, actions = data["state"][start:end].astype(np.float64), data["action"][start:end].astype(np.float64)
     env = gym.make("gym_pusht/PushT-v0", obs_type="state").unwrapped
     env.reset(seed=0)
-    pusht.set_pusht_state(env, states[0])
+    set_pusht_state(env, states[0])
     worst = 0.0
     for t in range(len(actions) - 1):
         env.step(actions[t])

@@ -8,12 +8,17 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import load_script
+from conftest import REPO, load_script
 
 
 @pytest.fixture(scope="module")
 def scripts():
     return {name: load_script(name) for name in ("dit1dlnet_pusht", "diffusion_policy_unet", "diffusion_bc")}
+
+
+@pytest.fixture(scope="module")
+def protocols():
+    return load_script("pusht_protocols", REPO / "benchmarks" / "pusht_protocols.py")
 
 
 # -------------------------------------------------------------------------------------------- diffusion schedule
@@ -170,24 +175,37 @@ def test_dp_test_states_are_diffusion_policys(pusht):
     args = pusht.Args(eval_episodes=3)
     np.testing.assert_allclose(pusht.initial_states(args), DP_STATES, rtol=0, atol=1e-12)
     np.testing.assert_allclose(pusht.initial_states(pusht.Args(eval_episodes=3, eval_seed=100001))[0], DP_STATES[1])
-    # CleanDiffuser: numpy seeded with the training seed, one env seed drawn once (seed 0 -> 2732, found by running
-    # CleanDiffuser's own env code), the same state in every episode
-    single = pusht.initial_states(pusht.Args(eval_episodes=4, eval_states="single", seed=0))
+
+
+def test_single_state_is_cleandiffusers(pusht, protocols):
+    """benchmarks/pusht_protocols.py --protocol single. CleanDiffuser: numpy seeded with the training seed, one env
+    seed drawn once (seed 0 -> 2732, found by running CleanDiffuser's own env code), the same state in every
+    episode."""
+    assert protocols.cleandiffuser_env_seed(0) == 2732
+    single = protocols.protocol_states(pusht, "single", pusht.Args(eval_episodes=4, seed=0))
     np.testing.assert_allclose(single, [[297, 62, 165, 331, 6.1457477680568715]] * 4, rtol=0, atol=1e-12)
-    assert not np.array_equal(pusht.initial_states(pusht.Args(eval_episodes=1, eval_states="single", seed=1)),
+    assert not np.array_equal(protocols.protocol_states(pusht, "single", pusht.Args(eval_episodes=1, seed=1)),
                               single[:1])
 
 
-@pytest.mark.parametrize("eval_states", ["dp", "single"])
-def test_evaluation_starts_from_the_drawn_state_with_each_protocols_setter(pusht, eval_states):
+@pytest.mark.parametrize("eval_states", ["dp", "gym", "single"])
+def test_evaluation_starts_from_the_drawn_state_with_each_protocols_setter(pusht, protocols, eval_states):
     """The first observation the policy sees. DP's test envs (legacy) set the block's position, then its angle,
     which turns the block about its centre of gravity: the position moves off the drawn one, exactly as in
-    gym-pusht's reset_to_state. CleanDiffuser's env sets the angle first, so the block sits at the drawn position."""
-    args = pusht.Args(obs_type="state", eval_episodes=2, num_envs=2, max_episode_steps=1, eval_states=eval_states,
-                      seed=0)
+    gym-pusht's reset_to_state (the scripts' dp states, and pusht_protocols.py's gym states). CleanDiffuser's env
+    sets the angle first, so the block sits at the drawn position (pusht_protocols.py's single state)."""
+    args = pusht.Args(obs_type="state", eval_episodes=2, num_envs=2, max_episode_steps=1, seed=0)
     sampler = RecordingSampler()
-    result = pusht.evaluate(torch.nn.Linear(1, 1), identity_normalizer(pusht), sampler, args, torch.device("cpu"))
-    drawn = pusht.initial_states(args)
+    model, normalizer, device = torch.nn.Linear(1, 1), identity_normalizer(pusht), torch.device("cpu")
+    make_env = pusht.make_env
+    if eval_states == "dp":
+        result = pusht.evaluate(model, normalizer, sampler, args, device)
+        drawn = pusht.initial_states(args)
+    else:
+        result = protocols.evaluate_protocol(pusht, eval_states, model, normalizer, sampler, args, device)
+        drawn = protocols.protocol_states(pusht, eval_states, args)
+    assert pusht.make_env is make_env  # the tool's setter does not outlive its evaluation
+    assert result["eval_states"] == eval_states
     np.testing.assert_allclose(result["initial_states"], drawn)
     first = sampler.histories[0][:, -1].double().numpy()  # (2, 5) newest observation at t = 0
     np.testing.assert_allclose(first[:, :2], drawn[:, :2], atol=1e-4)  # the agent is where it was put
@@ -202,11 +220,11 @@ def test_evaluation_starts_from_the_drawn_state_with_each_protocols_setter(pusht
         env.close()
 
 
-def test_gym_states_are_what_gym_pusht_draws_for_the_seed(pusht):
-    """--eval-states gym: gym-pusht's own reset(seed) and a reset to our reproduction of its draw give the same
-    observation; DP's state for the same seed is another one."""
+def test_gym_states_are_what_gym_pusht_draws_for_the_seed(pusht, protocols):
+    """benchmarks/pusht_protocols.py --protocol gym: gym-pusht's own reset(seed) and a reset to our reproduction of
+    its draw give the same observation; DP's state for the same seed is another one."""
     env = gym.make("gym_pusht/PushT-v0", obs_type="state")
-    states = pusht.initial_states(pusht.Args(eval_episodes=3, eval_states="gym"))
+    states = protocols.protocol_states(pusht, "gym", pusht.Args(eval_episodes=3))
     for i, state in enumerate(states):
         drawn, _ = env.reset(seed=100_000 + i)
         again, _ = env.reset(options={"reset_to_state": state})

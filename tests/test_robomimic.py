@@ -1,7 +1,6 @@
 """dit1dlnet_robomimic.py: rotation and action conversions, the dataset loader and its checks, observations and a
 replay in robosuite against two generated Lift demos, and subprocess runs with tiny flags (train, save, resume,
 eval-only, bad input)."""
-import hashlib
 import json
 import os
 import shutil
@@ -14,8 +13,8 @@ import pytest
 import robosuite
 import torch
 
-from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, content_sha256, load_script,
-                      make_importable, only_run_dir, run_script)
+from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, make_importable,
+                      only_run_dir, run_script)
 
 SCRIPT = "dit1dlnet_robomimic"
 # Every script of the robomimic family: DiT1dLnet and the two baselines.
@@ -133,7 +132,6 @@ def test_loader_matches_the_file(rm, lift_hdf5):
         ends = np.cumsum([d.attrs["num_samples"] for d in demos])
         assert data["env_args"] == json.loads(f["data"].attrs["env_args"])
     assert data["obs"].shape == (len(obs), 19) and data["action"].shape == (len(obs), 10)
-    assert data["obs_widths"] == {"object": 10, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
     np.testing.assert_array_equal(data["episode_ends"], ends)
     np.testing.assert_allclose(data["obs"], obs, atol=1e-6)
     back = rm.policy_to_env_action(data["action"].astype(np.float64))
@@ -271,7 +269,7 @@ def test_file_with_only_delta_actions_is_converted(rm, lift_hdf5, tmp_path):
     np.testing.assert_allclose(converted["action"][unclipped], recorded["action"][unclipped], atol=1e-5)
     env = rm.make_env(env_args)
     try:
-        rm.reset_to_demo(env, model_file, states[0])
+        reset_to_demo(env, model_file, states[0])
         for action in rm.policy_to_env_action(converted["action"][:recorded["episode_ends"][0]].astype(np.float64)):
             env.step(action)
         assert env._check_success()
@@ -279,29 +277,12 @@ def test_file_with_only_delta_actions_is_converted(rm, lift_hdf5, tmp_path):
         env.close()
 
 
-def test_content_hash_follows_the_demos_not_the_file(rm, lift_hdf5, tmp_path):
-    """A rewrite of the same demos (another generation time, a dataset deleted and written again) changes the file's
-    hash but not the content hash of what a run loads; one changed action, or another episode subset, changes it."""
-    def identity(path, episodes=(0, 1)):
-        data = rm.load_robomimic_hdf5(str(path), "lift-ph", LIFT_KEYS)
-        content = rm.content_digest([data["obs"], data["action"], data["episode_ends"], np.array(episodes)])
-        assert content == content_sha256([data["obs"], data["action"], data["episode_ends"], np.array(episodes)])
-        return rm.dataset_identity(str(path))["sha256"], content
-
-    original = identity(lift_hdf5)
-    rewritten = tmp_path / "rewritten.hdf5"
-    shutil.copyfile(lift_hdf5, rewritten)
-    with h5py.File(rewritten, "a") as f:
-        f["data"].attrs["generation_seconds"] = 12345.0
-        actions = f["data/demo_0/actions_abs"][:]
-        del f["data/demo_0/actions_abs"]
-        f.create_dataset("data/demo_0/actions_abs", data=actions)
-    again = identity(rewritten)
-    assert again[0] != original[0] and again[1] == original[1]
-    assert identity(lift_hdf5, episodes=(1,))[1] != original[1]
-    with h5py.File(rewritten, "a") as f:
-        f["data/demo_0/actions_abs"][3, 0] += 1e-3
-    assert identity(rewritten)[1] != original[1]
+def test_dataset_identity_is_the_absolute_path_and_the_size(rm, lift_hdf5, monkeypatch):
+    """A run names the file it learned from by its absolute path and its size in bytes, also when given a relative
+    path (benchmarks/dataset_hash.py hashes the content)."""
+    monkeypatch.chdir(lift_hdf5.parent)
+    assert rm.dataset_identity(lift_hdf5.name) == {"path": str(lift_hdf5.resolve()),
+                                                   "bytes": os.path.getsize(lift_hdf5)}
 
 
 def test_missing_key_is_one_clean_error_line(lift_hdf5, tmp_path):
@@ -331,6 +312,23 @@ def test_no_dataset_anywhere_and_download_fails(script, tmp_path):
 
 
 # --------------------------------------------------------------------------------------------------- environment
+def reset_to_demo(env, model_file: str, state: np.ndarray):
+    """Put a robosuite env in a recorded state exactly: its model (object sizes and colors), then the sim state.
+
+    The OSC nullspace target, the joint configuration at reset, is not part of the sim state; without resetting it
+    to the recorded joints, replays drift by about 1e-2.
+    """
+    env.reset()
+    env.reset_from_xml_string(model_file)
+    env.sim.reset()
+    env.sim.set_state_from_flattened(state)
+    env.sim.forward()
+    for robot in env.robots:
+        for arm in robot.arms:
+            controller = robot.part_controllers[arm]
+            controller.update_initial_joints(env.sim.data.qpos[controller.qpos_index])
+
+
 def test_observation_and_replay_in_robosuite(rm, lift_hdf5):
     """The env built from env_args gives the dataset's observations, and the recorded actions_abs, converted to the
     policy's 10 dims and back, replay to success along the recorded states."""
@@ -341,7 +339,7 @@ def test_observation_and_replay_in_robosuite(rm, lift_hdf5):
         obs = np.concatenate([demo["obs"][k][()] for k in LIFT_KEYS], axis=1)
     env = rm.make_env(env_args)
     try:
-        rm.reset_to_demo(env, model_file, states[0])
+        reset_to_demo(env, model_file, states[0])
         np.testing.assert_allclose(rm.obs_to_vector(env._get_observations(force_update=True), LIFT_KEYS), obs[0],
                                    atol=1e-5)
         replayed = rm.policy_to_env_action(rm.env_to_policy_action(actions))
@@ -485,12 +483,11 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, l
         x = torch.as_tensor(data[key])
         assert torch.equal(rebuilt.normalize(x), fitted.normalize(x))
         torch.testing.assert_close(rebuilt.unnormalize(rebuilt.normalize(x)), x, atol=1e-5, rtol=1e-5)
-    # the run names the file it learned from, in eval.json and the checkpoint: absolute path, the SHA-256 of its
-    # bytes (hashlib here), the episodes, frames and windows used, and the hash of the arrays it learned from
+    # the run names the file it learned from, in eval.json and the checkpoint: its absolute path and size in bytes,
+    # and the episodes, frames and windows used
     assert report["dataset"] == final["dataset"] == {
-        "path": str(Path(lift_hdf5).resolve()), "sha256": hashlib.sha256(Path(lift_hdf5).read_bytes()).hexdigest(),
-        "episodes": 2, "frames": len(np.unique(windows)), "windows": len(windows),
-        "content_sha256": content_sha256([data["obs"], data["action"], data["episode_ends"], np.arange(2)])}
+        "path": str(Path(lift_hdf5).resolve()), "bytes": os.path.getsize(lift_hdf5),
+        "episodes": 2, "frames": len(np.unique(windows)), "windows": len(windows)}
     # "interrupt" at step 2: resume from that checkpoint and finish the run
     middle = tmp_path / "interrupted_at_2.pt"
     shutil.copyfile(run_dir / "checkpoint_2.pt", middle)

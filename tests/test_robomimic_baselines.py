@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from conftest import REPO, load_script
+from test_robomimic import reset_to_demo
 
 BASELINES = ("diffusion_policy_unet_robomimic", "diffusion_bc_robomimic")
 LIFT_KEYS = ["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
@@ -65,7 +66,7 @@ def test_delta_env_replays_the_recorded_delta_actions(scripts, lift_hdf5):
     env = dbc.make_env(env_args, action_space="delta")
     try:
         assert env.robots[0].part_controllers["right"].input_type == "delta"
-        dbc.reset_to_demo(env, model_file, states[0])
+        reset_to_demo(env, model_file, states[0])
         worst = 0.0
         for t, action in enumerate(actions):
             env.step(action)

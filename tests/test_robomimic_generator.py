@@ -366,10 +366,10 @@ def test_a_failed_attempt_is_recorded_with_how_it_failed():
 
 
 def test_transport_expert_attempts_watches_without_changing_the_attempt():
-    """benchmarks/transport_expert_attempts.py runs the generator's rollout with a step watcher: the watched attempt
+    """scripts/transport_expert_attempts.py runs the generator's rollout with a step watcher: the watched attempt
     must be the unwatched one (same length, kept), and the steps at which it saw each sub-task, and those at which
     each arm's wrist was at its joint limit, must be those read from the episode's recorded observations."""
-    tool = load_script("transport_expert_attempts", REPO / "benchmarks" / "transport_expert_attempts.py")
+    tool = load_script("transport_expert_attempts", REPO / "scripts" / "transport_expert_attempts.py")
     ep, _ = expert_episode("transport")
     task = tool.gen.TASKS["transport"]
     env = tool.gen.make_env(task.env_name, tool.gen.env_kwargs_for(task), seed=0)
@@ -392,12 +392,12 @@ def test_transport_expert_attempts_watches_without_changing_the_attempt():
 
 
 def test_transport_demo_margins_reads_a_real_episode():
-    """benchmarks/transport_demo_margins.py reads a demo's recorded states. On the expert's real episode its readings
+    """scripts/transport_demo_margins.py reads a demo's recorded states. On the expert's real episode its readings
     must match the ones taken another way: the gripper closes against the fingers' own closing in the recorded
     observation (the finger gap falling through 6 cm), robot1's wrist at its hammer close and its steps at the
     joint limit against the observation's robot1_joint_pos and the Panda's documented joint-6 limit (3.7525 rad),
     and the release height must lie between the bin's floor and its walls' top (0.15 m)."""
-    tool = load_script("transport_demo_margins", REPO / "benchmarks" / "transport_demo_margins.py")
+    tool = load_script("transport_demo_margins", REPO / "scripts" / "transport_demo_margins.py")
     ep, _ = expert_episode("transport")
     task = tool.gen.TASKS["transport"]
     env = tool.gen.make_env(task.env_name, tool.gen.env_kwargs_for(task))

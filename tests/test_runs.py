@@ -6,13 +6,12 @@ import os
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 import zarr
 
-from conftest import (REPO, SCRIPTS, assert_clean_error, assert_same_pusht_scores, assert_same_weights,
-                      content_sha256, load_script, only_run_dir, run_script)
+from conftest import (REPO, SCRIPTS, assert_clean_error, assert_same_pusht_scores, assert_same_weights, load_script,
+                      only_run_dir, run_script)
 
 each_script = pytest.mark.parametrize("script", SCRIPTS)
 NETWORK_NAME = {"dit1dlnet_pusht": "DiT1dLnet", "diffusion_policy_unet": "ConditionalUnet1D",
@@ -89,19 +88,17 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(script, pusht_zarr,
     assert_same_weights(final, resumed)
     report = json.loads((run_dir / "eval.json").read_text())
     assert [e["step"] for e in report["evaluations"]] == [3, 6]
-    # the run names the data it learned from, in eval.json and the checkpoint: the zarr store's absolute path, a
-    # SHA-256 over its files, and the episodes and frames used (all of them: read here with zarr itself)
+    # the run names the data it learned from, in eval.json and the checkpoint: the zarr store's absolute path, the
+    # size of its files in bytes (benchmarks/dataset_hash.py hashes them), and the episodes and frames used (all of
+    # them: read here with zarr itself)
     dataset = report["dataset"]
     assert dataset == resumed["dataset"] == final["dataset"]
-    assert dataset["path"] == str(Path(pusht_zarr).resolve()) and len(dataset["sha256"]) == 64
+    files = [os.path.join(folder, name) for folder, _, names in os.walk(pusht_zarr) for name in names]
+    assert dataset["path"] == str(Path(pusht_zarr).resolve())
+    assert dataset["bytes"] == sum(os.path.getsize(f) for f in files) and "sha256" not in dataset
     store = zarr.open(str(pusht_zarr), mode="r")
     ends = store["meta/episode_ends"][:]
     assert (dataset["episodes"], dataset["frames"]) == (len(ends), int(ends[-1])) and dataset["windows"] > 0
-    # and the hash of what it learned from: keypoint observations (state_to_obs is pinned against the dataset's own
-    # keypoints in test_pusht_units), actions, episode ends and the episodes used (all)
-    obs = load_script("dit1dlnet_pusht").state_to_obs(store["data/state"][:], "keypoints")
-    assert dataset["content_sha256"] == content_sha256(
-        [obs, store["data/action"][:].astype(np.float32), ends.astype(np.int64), np.arange(len(ends))])
     # the normalizer statistics travel with the checkpoint: evaluate with no dataset anywhere in reach
     elsewhere = tmp_path / "no_data"
     elsewhere.mkdir()
@@ -301,9 +298,10 @@ def test_eval_only_with_another_scripts_checkpoint_is_one_line(pusht_zarr, tmp_p
         assert_clean_error(proc, "written by diffusion_policy_unet.py")
 
 
-def test_a_checkpoint_saved_on_a_gpu_resumes_on_a_cpu(pusht_zarr, tmp_path):
-    """A CUDA generator's state (16 bytes: seed and offset) cannot be loaded into a CPU generator: the resumed run
-    reseeds its batch sampler, says so, and trains on. The checkpoint is made to look like a GPU one."""
+def test_a_checkpoint_saved_on_another_device_type_stops_the_resume_in_one_line(pusht_zarr, tmp_path):
+    """A CUDA generator's state (16 bytes: seed and offset) cannot be loaded into a CPU generator, nor the other way
+    round: resuming a GPU checkpoint on a CPU stops with one line naming the device, before anything is written.
+    The checkpoint is made to look like a GPU one."""
     script = "dit1dlnet_pusht"
     flags = ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "4", "--eval-every", "2"]
     proc = run_script(script, flags + ["--total-steps", "2"], cwd=tmp_path)
@@ -314,10 +312,11 @@ def test_a_checkpoint_saved_on_a_gpu_resumes_on_a_cpu(pusht_zarr, tmp_path):
     ckpt["rng"]["generator"] = torch.zeros(16, dtype=torch.uint8)  # the layout of a CUDA generator's state
     ckpt["rng"]["generator_device"] = "cuda"
     torch.save(ckpt, tmp_path / "from_gpu.pt")
+    before = folder_snapshot(run_dir)
     proc = run_script(script, flags + ["--resume", tmp_path / "from_gpu.pt"], cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    assert "was saved on cuda, this run is on cpu" in proc.stderr + proc.stdout
-    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"] == 4
+    assert_clean_error(proc, "from_gpu.pt was saved on cuda", "resume it on cuda")
+    assert folder_snapshot(run_dir) == before
+    assert len(list((tmp_path / "runs").iterdir())) == 1
 
 
 @each_script

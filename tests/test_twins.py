@@ -36,7 +36,6 @@ FAMILY_SPECIFIC = {
     "ARCH_KEYS": (FAMILIES, "Push-T's obs_type, robomimic's env_id and obs_keys, Kitchen's env_id and action_space"),
     "check_args": (FAMILIES, "each family's flags are checked"),
     "ENV_IDS": ({"kitchen"}, "robomimic's tasks vs Kitchen's datasets"),
-    "CPU_RECIPE": (FAMILIES, "each family's CPU recipe script"),
     "make_env": (FAMILIES, "gym-pusht vs robosuite vs FrankaKitchen-v1"),
     "env_worker": ({"kitchen"}, "a robosuite env vs a FrankaKitchen-v1 env in the worker process"),
     "env_to_policy_action": ({"kitchen"}, "robomimic's 6D rotations vs Kitchen's joint targets or velocities"),
@@ -49,6 +48,7 @@ FAMILY_SPECIFIC = {
     "load_checkpoint": ({"pusht"}, "a robomimic or Kitchen checkpoint also carries the env_args its env is built "
                                    "from"),
     "take_replies": ({"kitchen"}, "a robomimic episode ends at success; a Kitchen episode collects its tasks"),
+    "log_evaluation": ({"kitchen"}, "Kitchen also logs p1..p7 and Diffusion Policy's tasks / 7"),
     "evaluate": (FAMILIES, "the simulator: vectorized gym-pusht in-process vs robosuite or kitchen worker "
                            "processes, and Kitchen's p1..p7"),
     "__main__": ({"pusht"}, "robomimic and Kitchen build their evaluation env from the dataset's (or checkpoint's) "
@@ -60,7 +60,6 @@ METHOD_SPECIFIC = {
     "ARCH_KEYS": (METHODS, FAMILIES, "each network's architecture flags"),
     "check_args": (METHODS, FAMILIES, "each network's flags are checked"),
     "build_model": (METHODS, FAMILIES, "the network itself"),
-    "CPU_RECIPE": (METHODS, FAMILIES, "each method's CPU recipe script"),
     "DDPM": ({"dbc"}, FAMILIES, "DiffusionBC's sampler adds Diffusion-X, extra denoising passes at k = 0"),
     "evaluate": ({"dbc"}, FAMILIES, "DiffusionBC's one-action chunk starts at the newest observation, and it "
                                     "samples with Diffusion-X; on robomimic it may execute delta actions"),
@@ -128,13 +127,13 @@ def test_every_shared_definition_is_identical_unless_allowed(defs):
     # what the test covers: every name two scripts share is compared somewhere, unless allow-listed for all pairs
     compared = {name for name, _, _ in compared_pairs(defs)}
     shared = {name for a, b in itertools.combinations(defs, 2) for name in defs[a].keys() & defs[b].keys()}
-    assert shared - compared <= {"Args", "ARCH_KEYS", "check_args", "CPU_RECIPE"}
+    assert shared - compared <= {"Args", "ARCH_KEYS", "check_args"}
     for must in ("DDPM", "Normalizer", "make_windows", "save_checkpoint", "load_checkpoint", "summarize",
-                 "evaluate", "initial_states", "dp_initial_state", "set_pusht_state", "block_keypoints",
-                 "DiT1dLnet", "DiTBlock", "ChiResidualBlock", "RobosuiteVectorEnv", "env_worker", "make_env",
-                 "load_robomimic_hdf5", "delta_to_absolute_actions", "__main__", "KitchenVectorEnv",
+                 "evaluate", "initial_states", "dp_initial_state", "block_keypoints", "check_run_args",
+                 "check_resumable", "DiT1dLnet", "DiTBlock", "ChiResidualBlock", "RobosuiteVectorEnv", "env_worker",
+                 "make_env", "load_robomimic_hdf5", "delta_to_absolute_actions", "__main__", "KitchenVectorEnv",
                  "load_minari_hdf5", "task_metrics", "data_roots", "read_array", "init_distributed", "global_mean",
-                 "ranks_agree", "NoWriter"):
+                 "ranks_agree", "NoWriter", "log_evaluation", "dataset_identity"):
         assert must in compared, must
 
 

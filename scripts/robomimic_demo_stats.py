@@ -9,7 +9,7 @@ the controller's tracking.
   * jerk: the mean norm of the third difference of the position over dt^3 (m/s^3);
   * idle: the fraction of steps whose commanded position moves less than 1 mm (pauses, waiting).
 
-    python benchmarks/robomimic_demo_stats.py data/robomimic/square/{ph,mh}/low_dim_v15.hdf5
+    python scripts/robomimic_demo_stats.py data/robomimic/square/{ph,mh}/low_dim_v15.hdf5
 """
 import json
 import sys

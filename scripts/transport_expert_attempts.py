@@ -7,8 +7,8 @@ the hammer was when robot1 last opened its hand. Nothing is written. The attempt
 attempts of a generator run with the same seed, which takes the classes in turn. `--mh-pace` and `--mh-noise` try
 other values of transport's Task.mh_pace and Task.mh_noise on the same states.
 
-    python benchmarks/transport_expert_attempts.py --operator worse --attempts 40 --seed 7
-    python benchmarks/transport_expert_attempts.py --operator worse --attempts 36 --seed 7 --mh-pace 0.2
+    python scripts/transport_expert_attempts.py --operator worse --attempts 40 --seed 7
+    python scripts/transport_expert_attempts.py --operator worse --attempts 36 --seed 7 --mh-pace 0.2
 """
 import importlib.util
 import json
@@ -31,7 +31,7 @@ def load(name: str, path: Path):
 
 
 progress = load("transport_progress", REPO / "benchmarks" / "transport_progress.py")
-margins = load("transport_demo_margins", REPO / "benchmarks" / "transport_demo_margins.py")
+margins = load("transport_demo_margins", REPO / "scripts" / "transport_demo_margins.py")
 gen = margins.gen  # the generator module, loaded once (margins loads it)
 
 
@@ -49,7 +49,7 @@ class Args:
 
 # A wrist at its limit this long is stuck there, not passing through it while reaching low near the base (kept demos
 # of the second revision's ph and mh files spent at most 26 steps at it, the third revision's none:
-# benchmarks/transport_demo_margins.py).
+# scripts/transport_demo_margins.py).
 STUCK = 100
 
 

@@ -14,7 +14,7 @@ each demo, the quantities such a threshold would test:
 
 It resets the env to each demo's model_file and recorded states, as `--validate` does, and replays nothing.
 
-    python benchmarks/transport_demo_margins.py data/robomimic/transport/ph/low_dim_v15.hdf5
+    python scripts/transport_demo_margins.py data/robomimic/transport/ph/low_dim_v15.hdf5
 """
 import importlib.util
 import json
