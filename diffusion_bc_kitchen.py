@@ -934,8 +934,9 @@ if __name__ == "__main__":
     try:
         check_args(args)
         check_run_args(args, world_size)
-        ckpt = load_checkpoint(args.checkpoint if args.eval_only else args.resume) if args.eval_only or args.resume \
-            else None
+        ckpt = None  # the checkpoint to evaluate or to resume from
+        if args.eval_only or args.resume is not None:
+            ckpt = load_checkpoint(args.checkpoint if args.eval_only else args.resume)
         if args.eval_only:  # the network comes from the checkpoint, the evaluation settings from the flags
             for key in ARCH_KEYS:
                 setattr(args, key, ckpt["args"][key])

@@ -45,10 +45,21 @@ class Args:
     """MAX is the best of this many final evaluations (the paper: 10)"""
 
 
+def tasks_over_7(evaluation: dict) -> float:
+    """Diffusion Policy's Kitchen metric, the mean of distinct completed tasks / 7: as recorded, or from the
+    episodes' task lists (eval.json files written before it was recorded)."""
+    if "tasks_over_7" in evaluation:
+        return evaluation["tasks_over_7"]
+    return statistics.fmean(len(set(tasks)) / 7 for tasks in evaluation["tasks"])
+
+
 def last_and_max(evaluations: list, window: int = 10) -> dict:
     evaluations = sorted(evaluations, key=lambda e: e["step"])
+    if "tasks" in evaluations[-1]:  # Kitchen
+        evaluations = [{**e, "tasks_over_7": tasks_over_7(e)} for e in evaluations]
     last, recent = evaluations[-1], evaluations[-window:]
     metrics = ["score", "success_rate"] + [f"p{i}" for i in range(1, 5) if f"p{i}" in last]
+    metrics += ["tasks_over_7"] if "tasks_over_7" in last else []
     return {"last_step": last["step"], "evaluations": len(evaluations),
             **{f"last_{m}": last[m] for m in metrics}, **{f"max_{m}": max(e[m] for e in recent) for m in metrics}}
 
@@ -112,14 +123,16 @@ def markdown(groups: dict) -> str:
 
 
 def p_markdown(groups: dict) -> str:
-    """Table 2: p1..p4 of the Franka Kitchen groups, LAST / MAX (mean over seeds)."""
+    """Table 2: p1..p4 and Diffusion Policy's tasks / 7 of the Franka Kitchen groups, LAST / MAX, mean ± std over
+    seeds."""
     kitchen = {k: g for k, g in groups.items() if "last_p1" in g}
     if not kitchen:
         return ""
-    lines = ["| benchmark | method (exp_name) | seeds | p1 LAST / MAX | p2 LAST / MAX | p3 LAST / MAX | p4 LAST / MAX |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| benchmark | method (exp_name) | seeds | p1 LAST / MAX | p2 LAST / MAX | p3 LAST / MAX | p4 LAST / MAX "
+             "| tasks / 7 LAST / MAX |", "|---|---|---|---|---|---|---|---|"]
     for (env_id, exp_name), g in sorted(kitchen.items()):
-        cells = [f"{g[f'last_p{i}'][0]:.3f} / {g[f'max_p{i}'][0]:.3f}" for i in range(1, 5)]
+        cells = [" / ".join(f"{g[m][0]:.3f} ± {g[m][1]:.3f}" if m in g else "-" for m in (f"last_{key}", f"max_{key}"))
+                 for key in ("p1", "p2", "p3", "p4", "tasks_over_7")]
         lines.append(f"| {env_id} | {exp_name} | {', '.join(map(str, sorted(g['seeds'])))} | " + " | ".join(cells)
                      + " |")
     return "\n".join(lines)

@@ -157,18 +157,21 @@ def test_results_table_lists_the_datasets_and_warns_when_seeds_learned_from_diff
 
 def test_results_table_gives_kitchen_runs_the_p_table(tmp_path):
     """A Kitchen run's evaluations carry p1..p7: the second table has LAST / MAX of p1..p4 (MAX of each p on its
-    own, over the last 10 evaluations)."""
+    own, over the last 10 evaluations), and of Diffusion Policy's tasks / 7, derived from the episodes' task lists
+    where an eval.json predates its record (distinct tasks: 1/7, 3/14, then 1/7)."""
     folder = tmp_path / "kitchen-complete__kitchen_x__0__123"
     folder.mkdir()
     ps = [[1.0, 0.5, 0.2, 0.0], [0.8, 0.8, 0.4, 0.1], [0.9, 0.6, 0.3, 0.05]]
-    evaluations = [{"step": 10 * (i + 1), "score": sum(p) / 4, "success_rate": p[3],
+    tasks = [[["microwave", "kettle"], []], [["microwave", "kettle", "microwave"], ["kettle"]], [["kettle"]] * 2]
+    evaluations = [{"step": 10 * (i + 1), "score": sum(p) / 4, "success_rate": p[3], "tasks": tasks[i],
                     **{f"p{j + 1}": v for j, v in enumerate(p)}, "p5": 0.0, "p6": 0.0, "p7": 0.0}
                    for i, p in enumerate(ps)]
     (folder / "eval.json").write_text(json.dumps({"evaluations": evaluations}))
     proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "results_table.py"), str(folder)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert "| kitchen-complete | kitchen_x | 0 | 0.900 / 1.000 | 0.600 / 0.800 | 0.300 / 0.400 | 0.050 / 0.100 |" \
+    assert ("| kitchen-complete | kitchen_x | 0 | 0.900 ± 0.000 / 1.000 ± 0.000 | 0.600 ± 0.000 / 0.800 ± 0.000 | "
+            "0.300 ± 0.000 / 0.400 ± 0.000 | 0.050 ± 0.000 / 0.100 ± 0.000 | 0.143 ± 0.000 / 0.214 ± 0.000 |") \
         in proc.stdout
     assert "| kitchen-complete | kitchen_x | 0 | - | 3 | 0.463 ± 0.000 | 0.050 ± 0.000 | 0.525 ± 0.000 |" \
         in proc.stdout
@@ -351,3 +354,31 @@ def test_dataset_hash_content_is_the_hash_of_the_arrays_the_script_trains_on(sma
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["content_sha256"] != report["content_sha256"]
     assert json.loads(proc.stdout)["sha256"] == report["sha256"]
+
+
+def test_compare_runs_against_textbook_values(tmp_path):
+    """benchmarks/compare_runs.py: Fisher's exact test on the lady-tasting-tea table [[3, 1], [1, 3]] is 34/70 =
+    0.4857 (two-sided); the exact permutation test of seed means [1, 2, 3] against [4, 5, 6] finds 2 of the 20 splits
+    as extreme (p = 0.1); neither separates. All-success against all-failure over 3 x 50 episodes does."""
+    compare = load_script("compare_runs", REPO / "benchmarks" / "compare_runs.py").compare
+
+    def run(name, score, scores, successes):
+        folder = tmp_path / name
+        folder.mkdir()
+        evaluation = {"step": 10, "score": score, "success_rate": sum(successes) / max(len(successes), 1),
+                      "scores": scores, "successes": successes}
+        (folder / "eval.json").write_text(json.dumps({"evaluations": [{**evaluation, "step": 5}, evaluation]}))
+        return str(folder)
+
+    a = [run("a0", 1.0, [1.0, 1.0], [True, True]), run("a1", 2.0, [1.0, 0.0], [True, False]),
+         run("a2", 3.0, [], [])]
+    b = [run("b0", 4.0, [0.0, 0.0], [False, False]), run("b1", 5.0, [1.0, 0.0], [True, False]),
+         run("b2", 6.0, [], [])]
+    result = compare(a, b)
+    assert result["fisher_p"] == pytest.approx(34 / 70)
+    assert result["permutation_p"] == pytest.approx(0.1)
+    assert result["successes"] == {"a": 3, "b": 1} and result["episodes"] == {"a": 4, "b": 4}
+    assert result["mean_std"]["a"] == pytest.approx((2.0, 1.0)) and result["verdict"] == "not separated"
+    good = [run(f"g{i}", 0.9 + i / 100, [1.0] * 50, [True] * 50) for i in range(3)]
+    bad = [run(f"x{i}", 0.1 + i / 100, [0.0] * 50, [False] * 50) for i in range(3)]
+    assert compare(good, bad)["verdict"] == "a ahead" and compare(bad, good)["verdict"] == "b ahead"
