@@ -665,10 +665,10 @@ def take_replies(replies: dict, seeds: list, obs: np.ndarray, done: np.ndarray, 
             ended += 1
             continue
         obs[i] = reply["obs"]
-        tasks[i] = reply["tasks"]
+        tasks[i] = list(dict.fromkeys(reply["tasks"]))  # each task once, in the order it was first completed
         if reply["frame"] is not None and i in frames:
             frames[i].append(reply["frame"])
-        if len(set(tasks[i])) == len(ALL_TASKS):
+        if len(tasks[i]) == len(ALL_TASKS):
             done[i] = True
             ended += 1
     return ended
@@ -772,9 +772,8 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
         single_ms.append((time.perf_counter() - start) * 1000)
     model.train()
     metrics = task_metrics(episode_tasks)
-    counts = [len(set(t)) for t in episode_tasks]
-    return {"seeds": seeds, "tasks": episode_tasks, "scores": [min(n, 4) / 4 for n in counts],
-            "successes": [n >= 4 for n in counts], "errors": errors, "final_obs": final_obs, **metrics,
+    return {"seeds": seeds, "tasks": episode_tasks, "scores": [min(len(t), 4) / 4 for t in episode_tasks],
+            "successes": [len(t) >= 4 for t in episode_tasks], "errors": errors, "final_obs": final_obs, **metrics,
             "success_rate": metrics["p4"],
             "inference_ms_batch": float(np.median(chunk_ms)),
             "inference_ms_batch1": float(np.median(single_ms[1:]))}
@@ -916,9 +915,10 @@ def init_distributed(args, world_size: int) -> tuple:
 
 def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
     """The mean of a scalar over the ranks (the value itself in a plain run)."""
+    if world_size == 1:
+        return value.detach()
     total = value.detach().clone()
-    if world_size > 1:
-        dist.all_reduce(total)
+    dist.all_reduce(total)
     return total / world_size
 
 

@@ -1144,9 +1144,10 @@ def init_distributed(args, world_size: int) -> tuple:
 
 def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
     """The mean of a scalar over the ranks (the value itself in a plain run)."""
+    if world_size == 1:
+        return value.detach()
     total = value.detach().clone()
-    if world_size > 1:
-        dist.all_reduce(total)
+    dist.all_reduce(total)
     return total / world_size
 
 

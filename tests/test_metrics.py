@@ -108,39 +108,49 @@ def test_pusht_score_success_end_and_first_history(name, monkeypatch):
     np.testing.assert_array_equal(sampler.histories[1].numpy()[0, :, 0], [10, 11] if dbc else [17, 18])
 
 
+class ScriptedPool:
+    """In place of a family's worker pool (RobosuiteVectorEnv, KitchenVectorEnv): the same reset/step/close calls, in
+    this process. Env i plays episode seed - 100000; `steps_of` keeps each episode's step count."""
+    made = []
+    action_shape = None
+
+    def __init__(self, *args, **kwargs):
+        self.steps, self.episode, self.steps_of = {}, {}, {}
+        type(self).made.append(self)
+
+    def start(self, i, episode):
+        self.episode[i], self.steps[i] = episode, 0
+
+    def reset(self, seeds, record):
+        for i, seed in seeds.items():
+            self.start(i, seed - 100_000)
+        return {i: self.reply(i) for i in seeds}
+
+    def step(self, actions, record):
+        for i, action in actions.items():
+            assert np.shape(action) == self.action_shape
+            self.steps[i] += 1
+            self.steps_of[self.episode[i]] = self.steps[i]
+        return {i: self.reply(i) for i in actions}
+
+    def close(self):
+        pass
+
+
 # ------------------------------------------------------------------------------------------------------- robomimic
 # Episode i (seed eval_seed + i) observes [20 + t, i, 0, 1] after t steps and is solved at the steps in
 # ROBOMIMIC_SOLVED[i]: the first of them is a success that ends the episode.
 ROBOMIMIC_SOLVED = {0: {7, 8, 9}, 1: set(), 2: {3}}  # success at step 7; never (runs to the limit); at step 3
 
 
-class ScriptedRobosuitePool:
-    """In place of RobosuiteVectorEnv: the same reset/step/close calls, in this process."""
+class ScriptedRobosuitePool(ScriptedPool):
     made = []
+    action_shape = (7,)  # the env's [pos 3, axis-angle 3, gripper 1]
 
-    def __init__(self, num_envs, env_args, obs_keys, num_render=0, action_space="absolute"):
-        self.steps, self.episode, self.steps_of = {}, {}, {}  # by env, and each episode's steps
-        ScriptedRobosuitePool.made.append(self)
-
-    def _reply(self, i):
+    def reply(self, i):
         episode, t = self.episode[i], self.steps[i]
         return {"obs": np.array([20 + t, episode, 0, 1], dtype=np.float32), "success": t in ROBOMIMIC_SOLVED[episode],
                 "frame": None, "error": None, "render_error": None}
-
-    def reset(self, seeds, record):
-        for i, seed in seeds.items():
-            self.episode[i], self.steps[i] = seed - 100_000, 0
-        return {i: self._reply(i) for i in seeds}
-
-    def step(self, actions, record):
-        for i, action in actions.items():
-            assert np.shape(action) == (7,)  # the env's [pos 3, axis-angle 3, gripper 1]
-            self.steps[i] += 1
-            self.steps_of[self.episode[i]] = self.steps[i]
-        return {i: self._reply(i) for i in actions}
-
-    def close(self):
-        pass
 
 
 @pytest.mark.parametrize("name", ROBOMIMIC)
@@ -174,32 +184,22 @@ KITCHEN_EVENTS = {0: {3: ["microwave"], 6: ["kettle"], 9: ["microwave"]},
                   2: {}}
 
 
-class ScriptedKitchenPool:
+class ScriptedKitchenPool(ScriptedPool):
     made = []
+    action_shape = (9,)
 
-    def __init__(self, num_envs, env_args, max_episode_steps, num_render=0):
-        self.steps, self.episode, self.tasks, self.steps_of = {}, {}, {}, {}
-        ScriptedKitchenPool.made.append(self)
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.tasks = {}  # by env: the tasks completed so far, as the env reports them
 
-    def _reply(self, i):
+    def start(self, i, episode):
+        super().start(i, episode)
+        self.tasks[i] = []
+
+    def reply(self, i):
         self.tasks[i] += KITCHEN_EVENTS[self.episode[i]].get(self.steps[i], [])
         return {"obs": np.full(59, 100 * self.episode[i] + self.steps[i], dtype=np.float32),
                 "tasks": list(self.tasks[i]), "frame": None, "error": None, "render_error": None}
-
-    def reset(self, seeds, record):
-        for i, seed in seeds.items():
-            self.episode[i], self.steps[i], self.tasks[i] = seed - 100_000, 0, []
-        return {i: self._reply(i) for i in seeds}
-
-    def step(self, actions, record):
-        for i, action in actions.items():
-            assert np.shape(action) == (9,)
-            self.steps[i] += 1
-            self.steps_of[self.episode[i]] = self.steps[i]
-        return {i: self._reply(i) for i in actions}
-
-    def close(self):
-        pass
 
 
 @pytest.mark.parametrize("name", KITCHEN)
