@@ -1,13 +1,17 @@
 """Mutation check of the test suite: plant one realistic one-line bug at a time and see whether the tests catch it.
 
 Each mutant replaces one line of code in every script that holds it (a bug made consistently in all twins, so that
-the twin test cannot be what catches it), in a scratch copy of the repository, then runs the test files that
-should notice, without tests/test_twins.py. The twin test's own check, that a one-token change in any one copy
-fails it, is test_twins.test_a_one_token_change_in_any_compared_definition_of_any_script_fails_the_test.
+the twin test cannot be what catches it), in a scratch copy of the repository, then runs the whole suite without
+tests/test_twins.py, stopping at the first failure: the tests named for the mutant first (those that should notice),
+then every other test file. A mutant survives only if no test of the suite fails. The twin test's own check, that a
+one-token change in any one copy fails it, is
+test_twins.test_a_one_token_change_in_any_compared_definition_of_any_script_fails_the_test.
 
-    python scripts/mutation_check.py                 # every mutant; prints a Markdown table
+    python scripts/mutation_check.py                 # every mutant over the whole suite; prints a Markdown table
     python scripts/mutation_check.py --only 3 7      # some of them
+    python scripts/mutation_check.py --named-only    # only the tests named for each mutant (quicker)
 """
+import re
 import shutil
 import subprocess
 import sys
@@ -147,20 +151,32 @@ MUTANTS = [
 class Args:
     only: List[int] = field(default_factory=list)
     """mutant numbers to run (default: all)"""
-    timeout: int = 900
+    timeout: int = 1800
     """seconds per mutant"""
+    named_only: bool = False
+    """run only the tests named for each mutant, not the rest of the suite after them"""
+
+
+def rest_of_suite(root: Path) -> list:
+    """Every test file but the twin test. (Given in one pytest call with the named tests, a file would be collected
+    where it comes last, so the named tests run in a call of their own first.)"""
+    return sorted(str(p.relative_to(root)) for p in (root / "tests").glob("test_*.py") if p.name != "test_twins.py")
 
 
 def run_tests(root: Path, tests: list, timeout: int) -> tuple:
+    """(exit code, pytest's last line, the first failing test or '', seconds)."""
     start = time.time()
     try:
-        proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
+        # one process (no pytest.ini addopts, so no xdist workers): the tests run in the order given
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-o", "addopts=-p no:cacheprovider", *tests],
                               cwd=root, capture_output=True, text=True, timeout=timeout)
         code = proc.returncode
         tail = (proc.stdout.strip().splitlines() or [""])[-1]
+        failed = re.search(r"^(?:FAILED|ERROR) (\S+)", proc.stdout, re.M)
+        first = failed.group(1) if failed else ""
     except subprocess.TimeoutExpired:
-        code, tail = -1, "timeout"
-    return code, tail, time.time() - start
+        code, tail, first = -1, "timeout", ""
+    return code, tail, first, time.time() - start
 
 
 def main():
@@ -185,15 +201,21 @@ def main():
             originals = {t: (root / t).read_text() for t in targets}
             for target, text in originals.items():
                 (root / target).write_text(text.replace(old, new))
-            code, tail, seconds = run_tests(root, tests, args.timeout)
+            code, tail, first, seconds = run_tests(root, tests, args.timeout)
+            if code in (0, 5) and not args.named_only:  # the named tests pass: the rest of the suite
+                code, tail, first, more = run_tests(root, rest_of_suite(root), args.timeout)
+                seconds += more
             for target, text in originals.items():
                 (root / target).write_text(text)
             verdict = "caught" if code not in (0, 5) else "SURVIVED"
-            rows.append((i, what, len(targets), " ".join(Path(t).name for t in tests), verdict, tail, seconds))
-            print(f"{i:2d} {verdict:8s} {seconds:6.1f} s  {what}  [{tail}]", flush=True)
-    print("\n| # | bug (one line, in every copy) | copies | tests run | result |\n|---|---|---|---|---|")
-    for i, what, targets, tests, verdict, tail, _ in rows:
-        print(f"| {i} | {what} | {targets} | {tests} | {verdict} |")
+            caught_by = first.replace("tests/", "") if first else "-"
+            rows.append((i, what, len(targets), " ".join(Path(t).name for t in tests), verdict, caught_by, seconds))
+            print(f"{i:2d} {verdict:8s} {seconds:6.1f} s  {what}  [{caught_by}; {tail}]", flush=True)
+    suite = "the named tests" if args.named_only else "the whole suite but test_twins.py, the named tests first"
+    print(f"\nOver {suite}:\n\n| # | bug (one line, in every copy) | copies | named tests | result | first failing "
+          "test | seconds |\n|---|---|---|---|---|---|---|")
+    for i, what, targets, tests, verdict, caught_by, seconds in rows:
+        print(f"| {i} | {what} | {targets} | {tests} | {verdict} | {caught_by} | {seconds:.0f} |")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,20 @@ import torch
 torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parents[1]
+
+# pytest.ini runs the files in two worker processes, handing out whole files in collection order: the longest go first
+# (by their share of a one-process run), so that the two workers end together.
+LONGEST_FIRST = ("test_paper_grid.py", "test_robomimic.py", "test_kitchen.py", "test_runs.py",
+                 "test_robomimic_generator.py", "test_distributed.py", "test_learning.py", "test_benchmarks.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    if "PYTEST_XDIST_WORKER" not in os.environ:  # one process (-o addopts=, as mutation_check.py): as given
+        return
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its own order
+
+
 REAL_PUSHT = next((p for p in (REPO / "data" / "pusht" / "pusht_cchi_v7_replay.zarr",
                                REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr") if p.exists()),
                   None)
@@ -54,6 +68,67 @@ def run_script(name: str, args: list, cwd, tiny: bool = True, timeout: int = 300
            *map(str, args)]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def run_inline(name: str, args: list, cwd, tiny: bool = True, script_dir=REPO,
+               env: dict = None) -> subprocess.CompletedProcess:
+    """run_script's twin inside this process, for the runs that need no process of their own (bad input, short
+    Push-T runs whose facts are checked on their files): `python script.py args` from `cwd` with `env` added to
+    os.environ, run as __main__, with the exit status, stdout and stderr it would have as a subprocess (an uncaught
+    exception exits 1 with its traceback on stderr, as Python's own handler prints it). It saves 3-5 s of imports
+    per run. The RNG states, the environment, the working directory and sys.argv are put back afterwards, and the
+    TensorBoard writers a failed run left open are closed in its folder (as a process's exit would), so a run leaves
+    no trace on the tests after it."""
+    import contextlib
+    import io
+    import random
+    import runpy
+    import traceback
+
+    import torch.utils.tensorboard as tensorboard
+
+    opened = []
+
+    class SummaryWriter(tensorboard.SummaryWriter):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            opened.append(self)
+
+    path = Path(script_dir) / f"{name}.py"
+    argv = [str(path), *((TINY + NET_TINY[name]) if tiny else []), *map(str, args)]
+    out, err = io.StringIO(), io.StringIO()
+    saved = (sys.argv, os.getcwd(), random.getstate(), np.random.get_state(), torch.get_rng_state(),
+             torch.get_num_threads(), torch.backends.cudnn.deterministic, dict(os.environ))
+    code = 0
+    try:
+        tensorboard.SummaryWriter = SummaryWriter  # what the script imports
+        sys.argv = argv
+        os.environ.update({k: str(v) for k, v in (env or {}).items()})
+        os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                runpy.run_path(str(path), run_name="__main__")
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+                if exc.code is not None and not isinstance(exc.code, int):
+                    print(exc.code, file=sys.stderr)
+            except BaseException:  # noqa: BLE001  (what Python prints for an uncaught exception)
+                traceback.print_exc()
+                code = 1
+    finally:
+        for writer in opened:
+            writer.close()
+        tensorboard.SummaryWriter = SummaryWriter.__mro__[1]
+        sys.argv = saved[0]
+        os.chdir(saved[1])
+        random.setstate(saved[2])
+        np.random.set_state(saved[3])
+        torch.set_rng_state(saved[4])
+        torch.set_num_threads(saved[5])
+        torch.backends.cudnn.deterministic = saved[6]
+        os.environ.clear()
+        os.environ.update(saved[7])
+    return subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
 
 
 def make_importable(monkeypatch, name: str, module):

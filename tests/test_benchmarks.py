@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from conftest import (REPO, assert_clean_error, assert_same_pusht_scores, content_sha256, load_script, only_run_dir,
-                      run_script)
+                      run_inline)
 
 
 def test_model_size_latency_smoke(tmp_path):
@@ -260,15 +260,15 @@ def test_pusht_protocols_reevaluates_every_checkpoint_of_a_run_as_a_run_of_its_o
     """A run folder with checkpoint_2.pt, checkpoint_4.pt and checkpoint.pt (step 4 again): one evaluation per step,
     from gym-pusht's states for the run's own evaluation seeds, by the script's evaluate (the same scores as the
     tool's functions called here), in a run folder that results_table.py reads as a group of its own."""
-    proc = run_script("dit1dlnet_pusht", ["--dataset-path", pusht_zarr, "--seed", "3", "--save-model",
+    proc = run_inline("dit1dlnet_pusht", ["--dataset-path", pusht_zarr, "--seed", "3", "--save-model",
                                           "--keep-checkpoints"], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     run_dir = only_run_dir(tmp_path)
     work = tmp_path / "protocols"
     work.mkdir()
     tool = REPO / "benchmarks" / "pusht_protocols.py"
-    proc = subprocess.run([sys.executable, str(tool), str(run_dir), "--protocol", "gym", "--num-threads", "1"],
-                          cwd=work, capture_output=True, text=True, timeout=300)
+    proc = run_inline(tool.stem, [run_dir, "--protocol", "gym", "--num-threads", "1"], cwd=work, tiny=False,
+                      script_dir=tool.parent)
     assert proc.returncode == 0, proc.stderr
     out = only_run_dir(work)
     assert out.name.startswith("pusht__dit1dlnet_pusht-gym__3__")
@@ -293,12 +293,11 @@ def test_pusht_protocols_reevaluates_every_checkpoint_of_a_run_as_a_run_of_its_o
     assert "| pusht | dit1dlnet_pusht | 3 | dp |" in proc.stdout
     assert "| pusht | dit1dlnet_pusht-gym | 3 | gym |" in proc.stdout
     # a folder without checkpoints, or another family's checkpoint, is one error line
-    proc = subprocess.run([sys.executable, str(tool), str(work), "--protocol", "single"], capture_output=True,
-                          text=True, timeout=120)
+    proc = run_inline(tool.stem, [work, "--protocol", "single"], cwd=tmp_path, tiny=False, script_dir=tool.parent)
     assert_clean_error(proc, "holds no checkpoint_<step>.pt or checkpoint.pt")
     torch.save({**ckpt, "script": "dit1dlnet_robomimic.py"}, tmp_path / "robomimic.pt")
-    proc = subprocess.run([sys.executable, str(tool), str(tmp_path / "robomimic.pt"), "--protocol", "single"],
-                          capture_output=True, text=True, timeout=120)
+    proc = run_inline(tool.stem, [tmp_path / "robomimic.pt", "--protocol", "single"], cwd=tmp_path, tiny=False,
+                      script_dir=tool.parent)
     assert_clean_error(proc, "written by dit1dlnet_robomimic.py, not by a Push-T script")
 
 

@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from conftest import REPO, assert_same_weights, only_run_dir
+from conftest import REPO, assert_same_weights, only_run_dir, run_inline
 
 SCRIPT = REPO / "dit1dlnet_pusht.py"
 # A tiny DiT1dLnet (d/8 = 8 channels in 4 GroupNorm groups: no bias sits alone in its group, where its gradient
@@ -32,9 +32,9 @@ def torchrun(args: list, cwd, nproc: int = 2, timeout: int = 300) -> subprocess.
                           env={**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"})
 
 
-def python(args: list, cwd, timeout: int = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(SCRIPT), *map(str, args)], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+def python(args: list, cwd) -> subprocess.CompletedProcess:
+    """A plain run (one process, no torchrun), in this process (conftest.run_inline)."""
+    return run_inline(SCRIPT.stem, args, cwd, tiny=False)
 
 
 def with_flags(flags: list, **changes) -> list:

@@ -3,7 +3,6 @@ it), the action conversions against MuJoCo's own servo targets, the evaluation w
 targets, p_i and tasks / 7 from known task lists, the loader's checks and lookup order, and tiny
 train/save/resume/eval-only runs of each kitchen script."""
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -16,7 +15,7 @@ import pytest
 import torch
 
 from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, make_importable,
-                      only_run_dir, run_script)
+                      only_run_dir, run_inline, run_script)
 
 SCRIPT = "dit1dlnet_kitchen"
 KITCHEN_SCRIPTS = (SCRIPT, "diffusion_policy_unet_kitchen", "diffusion_bc_kitchen")
@@ -34,8 +33,11 @@ TINY_NET = {SCRIPT: [*NET_TINY["dit1dlnet_pusht"], "--diffusion-steps", "3"],
 each_script = pytest.mark.parametrize("script", KITCHEN_SCRIPTS)
 
 
-def run(args: list, cwd, tiny: bool = True, script: str = SCRIPT, **kwargs) -> subprocess.CompletedProcess:
-    return run_script(script, [*((TINY + TINY_NET[script]) if tiny else []), *args], cwd, tiny=False, **kwargs)
+def run(args: list, cwd, tiny: bool = True, script: str = SCRIPT, inline: bool = False,
+        **kwargs) -> subprocess.CompletedProcess:
+    """The script as a subprocess, or in this process (conftest.run_inline) for a run that stops at bad input."""
+    return (run_inline if inline else run_script)(script, [*((TINY + TINY_NET[script]) if tiny else []), *args], cwd,
+                                                  tiny=False, **kwargs)
 
 
 def generate(args: list, timeout: int = 600) -> subprocess.CompletedProcess:
@@ -253,7 +255,7 @@ def _replace(f, key, value):
 ])
 def test_a_damaged_dataset_is_one_clean_error_line(dataset, tmp_path, damage, metadata, fragments):
     path = damaged_copy(dataset, tmp_path / "damaged", damage, metadata)
-    proc = run(["--dataset-path", path], cwd=tmp_path)
+    proc = run(["--dataset-path", path], cwd=tmp_path, inline=True)
     assert_clean_error(proc, *fragments)
     assert not (tmp_path / "runs").exists()
 
@@ -263,16 +265,17 @@ def test_not_a_dataset_and_no_dataset_anywhere(tmp_path):
     (bogus / "data").mkdir(parents=True)
     (bogus / "data" / "main_data.hdf5").write_text("not an hdf5 file")
     (bogus / "data" / "metadata.json").write_text(json.dumps({"env_spec": json.dumps({"id": "FrankaKitchen-v1"})}))
-    assert_clean_error(run(["--dataset-path", bogus], cwd=tmp_path), "main_data.hdf5", "not a readable HDF5 file")
-    assert_clean_error(run(["--dataset-path", tmp_path / "nothing"], cwd=tmp_path), "neither a main_data.hdf5")
+    assert_clean_error(run(["--dataset-path", bogus], cwd=tmp_path, inline=True), "main_data.hdf5",
+                       "not a readable HDF5 file")
+    assert_clean_error(run(["--dataset-path", tmp_path / "nothing"], cwd=tmp_path, inline=True),
+                       "neither a main_data.hdf5")
     # a copy of the script with no data/ beside it and an empty Minari folder: the error says how to get data
     home = tmp_path / "project"
     home.mkdir()
     shutil.copyfile(REPO / f"{SCRIPT}.py", home / f"{SCRIPT}.py")
     empty = tmp_path / "empty_minari"
-    proc = subprocess.run([sys.executable, str(home / f"{SCRIPT}.py"), "--env-id", "kitchen-mixed"], cwd=home,
-                          capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "MINARI_DATASETS_PATH": str(empty)})
+    proc = run_inline(SCRIPT, ["--env-id", "kitchen-mixed"], cwd=home, tiny=False, script_dir=home,
+                      env={"MINARI_DATASETS_PATH": empty})
     assert_clean_error(proc, "no Franka Kitchen dataset found", "data/minari/dit1dlnet/kitchen-mixed-v0",
                        f"{empty}/D4RL/kitchen/mixed-v2", "python scripts/generate_kitchen_demos.py --dataset mixed",
                        "minari download D4RL/kitchen/mixed-v2", "--dataset-path")
@@ -361,7 +364,7 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, 
     assert_same_weights(final, resumed)
     # another action space is another network: resuming under it is refused
     other = "velocity" if ACTION_SPACE[script] == "position" else "position"
-    proc = run(flags + ["--resume", middle, "--action-space", other], cwd=tmp_path, script=script)
+    proc = run(flags + ["--resume", middle, "--action-space", other], cwd=tmp_path, script=script, inline=True)
     assert_clean_error(proc, f"--action-space {ACTION_SPACE[script]} (you passed {other})")
     # eval-only needs no dataset: the env comes from the checkpoint's env_args; video when a renderer works
     elsewhere = tmp_path / "no_data"

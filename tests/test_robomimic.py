@@ -14,7 +14,7 @@ import robosuite
 import torch
 
 from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, make_importable,
-                      only_run_dir, run_script)
+                      only_run_dir, run_inline, run_script)
 
 SCRIPT = "dit1dlnet_robomimic"
 # Every script of the robomimic family: DiT1dLnet and the two baselines.
@@ -35,8 +35,11 @@ ACTION_DIM = {SCRIPT: 10, "diffusion_policy_unet_robomimic": 10, "diffusion_bc_r
 ACTION_SPACE = {SCRIPT: "absolute", "diffusion_policy_unet_robomimic": "absolute", "diffusion_bc_robomimic": "delta"}
 
 
-def run(args: list, cwd, tiny: bool = True, script: str = SCRIPT, **kwargs) -> subprocess.CompletedProcess:
-    return run_script(script, [*((TINY + TINY_NET[script]) if tiny else []), *args], cwd, tiny=False, **kwargs)
+def run(args: list, cwd, tiny: bool = True, script: str = SCRIPT, inline: bool = False,
+        **kwargs) -> subprocess.CompletedProcess:
+    """The script as a subprocess, or in this process (conftest.run_inline) for a run that stops at bad input."""
+    return (run_inline if inline else run_script)(script, [*((TINY + TINY_NET[script]) if tiny else []), *args], cwd,
+                                                  tiny=False, **kwargs)
 
 
 @pytest.fixture(scope="session")
@@ -287,12 +290,13 @@ def test_dataset_identity_is_the_absolute_path_and_the_size(rm, lift_hdf5, monke
 
 def test_missing_key_is_one_clean_error_line(lift_hdf5, tmp_path):
     path = damaged_copy(lift_hdf5, tmp_path / "damaged.hdf5", lambda f: f["data/demo_1/obs"].__delitem__("object"))
-    proc = run(["--dataset-path", path], cwd=tmp_path)
+    proc = run(["--dataset-path", path], cwd=tmp_path, inline=True)
     assert_clean_error(proc, str(path), "'data/demo_1/obs/object'")
     assert not (tmp_path / "runs").exists()
     bogus = tmp_path / "bogus.hdf5"
     bogus.write_text("not an hdf5 file")
-    assert_clean_error(run(["--dataset-path", bogus, "--env-id", "can-ph"], cwd=tmp_path), "bogus.hdf5", "HDF5")
+    assert_clean_error(run(["--dataset-path", bogus, "--env-id", "can-ph"], cwd=tmp_path, inline=True),
+                       "bogus.hdf5", "HDF5")
 
 
 @each_script
@@ -302,7 +306,7 @@ def test_no_dataset_anywhere_and_download_fails(script, tmp_path):
     home.mkdir()
     shutil.copyfile(REPO / f"{script}.py", home / f"{script}.py")
     proc = run(["--env-id", "square-mh", "--dataset-url", "http://127.0.0.1:9/v1.5"], cwd=home, script=script,
-               script_dir=home)
+               script_dir=home, inline=True)
     assert_clean_error(proc, "no robomimic dataset found", "data/robomimic/square/mh/low_dim_v15.hdf5",
                        "shared/data/robomimic/square/mh/low_dim_v15.hdf5",
                        "http://127.0.0.1:9/v1.5/square/mh/low_dim_v15.hdf5",
@@ -500,7 +504,8 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, l
     report = json.loads((run_dir / "eval.json").read_text())
     assert [e["step"] for e in report["evaluations"]] == [2, 4]
     # the checkpoint names its benchmark: resuming it under another one is refused
-    proc = run(["--env-id", "can-ph", "--dataset-path", lift_hdf5, "--resume", middle], cwd=tmp_path, script=script)
+    proc = run(["--env-id", "can-ph", "--dataset-path", lift_hdf5, "--resume", middle], cwd=tmp_path, script=script,
+               inline=True)
     assert_clean_error(proc, "--env-id lift-ph (you passed can-ph)")
     # eval-only needs no dataset and no --env-id: the env comes from the checkpoint's env_args; video when a
     # renderer works

@@ -14,7 +14,7 @@ import h5py
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from conftest import load_script
+from conftest import load_script, run_inline
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "generate_robomimic_demos.py"
@@ -27,6 +27,11 @@ def run(*args, timeout: int = 300) -> subprocess.CompletedProcess:
                           timeout=timeout, env=env)
 
 
+def run_here(*args) -> subprocess.CompletedProcess:
+    """The generator in this process (conftest.run_inline), for the checks that need no process of their own."""
+    return run_inline(SCRIPT.stem, list(args), cwd=REPO, tiny=False, script_dir=SCRIPT.parent)
+
+
 def generate(path: Path, seed: int = 0) -> subprocess.CompletedProcess:
     proc = run("--task", "lift", "--num-demos", "2", "--seed", seed, "--out", path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -34,11 +39,9 @@ def generate(path: Path, seed: int = 0) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def lift_file(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("tmp") / "x.hdf5"
-    proc = generate(path)
-    assert "expert success rate" in proc.stdout, proc.stdout
-    return path
+def lift_file(lift_hdf5) -> Path:
+    """conftest's two Lift demos: `--task lift --num-demos 2` at the default seed 0, as generate() writes them."""
+    return lift_hdf5
 
 
 def test_structure(lift_file):
@@ -80,7 +83,7 @@ def test_structure(lift_file):
 
 
 def test_validate_replays_to_success(lift_file):
-    proc = run("--validate", lift_file)
+    proc = run_here("--validate", lift_file)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "replay success rate 1.000 (2/2)" in proc.stdout, proc.stdout
 
@@ -94,7 +97,7 @@ def test_validate_fails_when_a_replay_fails(lift_file, tmp_path):
         damaged = actions[()]
         damaged[:, 6] = -1.0  # gripper open throughout
         actions[...] = damaged
-    proc = run("--validate", broken)
+    proc = run_here("--validate", broken)
     assert proc.returncode != 0, proc.stdout
     assert "replay success rate 0.500 (1/2)" in proc.stdout, proc.stdout
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
@@ -105,7 +108,7 @@ def test_a_short_dataset_is_not_put_where_the_scripts_look(tmp_path):
     """Fewer successful demos than --num-demos: exit 1, and the file lands beside the requested path as
     *.partial.hdf5, so that a training script never picks up the short dataset by itself."""
     out = tmp_path / "lift" / "ph" / "low_dim_v15.hdf5"
-    proc = run("--task", "lift", "--num-demos", "3", "--max-attempts", "1", "--out", out)
+    proc = run_here("--task", "lift", "--num-demos", "3", "--max-attempts", "1", "--out", out)
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert not out.exists()
     partial = out.with_suffix(".partial.hdf5")
@@ -129,7 +132,7 @@ def test_missing_key_is_a_clean_error(lift_file, tmp_path, key):
     shutil.copy(lift_file, broken)
     with h5py.File(broken, "a") as f:
         del f[key]
-    proc = run("--validate", broken, timeout=120)
+    proc = run_here("--validate", broken)
     assert proc.returncode != 0, proc.stdout + proc.stderr
     assert "Traceback" not in proc.stderr, proc.stderr
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
@@ -137,7 +140,7 @@ def test_missing_key_is_a_clean_error(lift_file, tmp_path, key):
 
 
 def test_missing_file_is_a_clean_error(tmp_path):
-    proc = run("--validate", tmp_path / "nope.hdf5", timeout=120)
+    proc = run_here("--validate", tmp_path / "nope.hdf5")
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     assert [line for line in proc.stderr.splitlines() if line.startswith("error:")], proc.stderr
 
