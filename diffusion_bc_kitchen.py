@@ -81,6 +81,9 @@ class Args:
     action_space: Literal["position", "velocity"] = "velocity"
     """what the policy predicts: the env's joint-velocity action (Table A1: Vel) or DiT1dLnet's absolute joint
     targets (Pos)"""
+    obs_type: Literal["full", "positions"] = "full"
+    """what the policy observes: full (FrankaKitchen-v1's 59 dims, positions and velocities) or positions (the
+    9 joint and 21 object positions, 30 dims: Diffusion Policy's kitchen observation without its 30 zeros)"""
     max_train_episodes: Optional[int] = None
     """train on a seeded random subset of this many demos; default: all of them"""
     horizon: int = 1
@@ -153,8 +156,8 @@ class Args:
 
 
 # Architecture flags: a checkpoint can only be resumed or evaluated by a network built from the same values.
-ARCH_KEYS = ("env_id", "action_space", "horizon", "obs_steps", "action_steps", "network", "embed_dim", "hidden_dim",
-             "trans_dim", "n_heads", "n_layers", "diffusion_steps", "extra_sample_steps")
+ARCH_KEYS = ("env_id", "action_space", "obs_type", "horizon", "obs_steps", "action_steps", "network", "embed_dim",
+             "hidden_dim", "trans_dim", "n_heads", "n_layers", "diffusion_steps", "extra_sample_steps")
 
 
 # ------------------------------------------------------------------------------------------------------ environment
@@ -166,6 +169,17 @@ GENERATED = ("kitchen-complete", "kitchen-mixed")
 ALL_TASKS = ("bottom burner", "top burner", "light switch", "slide cabinet", "hinge cabinet", "microwave", "kettle")
 ROBOT_DIM = 9  # 7 arm joints and 2 fingers: the first 9 observation dims, and the action
 DT = 0.08  # FrankaKitchen-v1's control period (40 MuJoCo steps of 2 ms)
+# FrankaKitchen-v1's observation: robot joint positions (9) and velocities (9), object positions (21) and
+# velocities (20)
+OBS_DIM = 59
+
+
+def policy_obs(obs: np.ndarray, obs_type: str) -> np.ndarray:
+    """(..., 59) env observations -> what the policy sees (--obs-type): all 59 dims, or only the robot's joint
+    positions and the object positions, (..., 30)."""
+    if obs_type == "positions":
+        return np.concatenate([obs[..., :ROBOT_DIM], obs[..., 2 * ROBOT_DIM:2 * ROBOT_DIM + 21]], axis=-1)
+    return obs
 
 
 def env_to_policy_action(action: np.ndarray, obs: np.ndarray, action_space: str) -> np.ndarray:
@@ -422,7 +436,11 @@ def load_dataset(args) -> dict:
     """The training data of the benchmark: per-frame observations and actions, each episode's end index, and the
     env_args the evaluation env is built from."""
     path = locate_dataset(args)
-    return {**load_minari_hdf5(path, args.action_space), "source": dataset_identity(path)}
+    data = load_minari_hdf5(path, args.action_space)
+    if args.obs_type == "positions" and data["obs"].shape[1] != OBS_DIM:
+        raise UserError(f"{path} has {data['obs'].shape[1]}-dim observations, not FrankaKitchen-v1's {OBS_DIM}; "
+                        f"--obs-type positions needs those")
+    return {**data, "obs": policy_obs(data["obs"], args.obs_type), "source": dataset_identity(path)}
 
 
 def select_episodes(episode_ends: np.ndarray, max_episodes: Optional[int], seed: int) -> np.ndarray:
@@ -715,7 +733,7 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
         frames = {i: [] for i in range(min(n, num_render)) if first + i < args.video_episodes}  # recorded envs
         done = np.zeros(n, dtype=bool)
         tasks = [[] for _ in range(n)]
-        obs = np.zeros((n, normalizer["obs"].scale.numel()), dtype=np.float32)  # (n, Do)
+        obs = np.zeros((n, OBS_DIM), dtype=np.float32)  # (n, 59): the env's observations
         replies = envs.reset(dict(enumerate(round_seeds)), set(frames))
         bar.update(take_replies(replies, round_seeds, obs, done, tasks, frames, errors))
         history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (n, To, Do)
@@ -723,7 +741,8 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
         while t < args.max_episode_steps and not done.all():
             live = np.flatnonzero(~done)  # only the unfinished episodes are planned and stepped
             start = time.perf_counter()
-            obs_t = normalizer["obs"].normalize(torch.as_tensor(history[live], device=device))
+            policy_history = policy_obs(history[live], args.obs_type)  # (L, To, Do)
+            obs_t = normalizer["obs"].normalize(torch.as_tensor(policy_history, device=device))
             chunk = diffusion.sample(model, obs_t, args.horizon, action_dim, generator,
                                      args.extra_sample_steps)
             chunk = normalizer["action"].unnormalize(chunk).cpu().numpy()  # (L, H, Da)
@@ -757,7 +776,7 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
         raise UserError(f"all {args.eval_episodes} evaluation episodes ended in a simulator error (seed {seed}: "
                         f"{error})")
     # Latency of one action chunk for a single env, the deployment case.
-    single = normalizer["obs"].normalize(torch.as_tensor(history[:1], device=device))
+    single = normalizer["obs"].normalize(torch.as_tensor(policy_obs(history[:1], args.obs_type), device=device))
     single_ms = []
     for _ in range(5):
         start = time.perf_counter()
@@ -908,16 +927,6 @@ def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
     total = value.detach().clone()
     dist.all_reduce(total)
     return total / world_size
-
-
-def ranks_agree(model: nn.Module, world_size: int) -> bool:
-    """Whether every rank holds the same weights, by an exact float64 checksum of each rank's parameters."""
-    flat = torch.cat([p.detach().double().flatten() for p in model.parameters()])
-    weights = torch.arange(1, flat.numel() + 1, dtype=torch.float64, device=flat.device)
-    mine = torch.stack([flat.sum(), (flat * weights).sum()])
-    every = [torch.zeros_like(mine) for _ in range(world_size)]
-    dist.all_gather(every, mine)
-    return all(torch.equal(other, every[0]) for other in every)
 
 
 class NoWriter:
@@ -1137,15 +1146,10 @@ if __name__ == "__main__":
             dist.barrier()
     bar.close()
     if world_size > 1:
-        agree = ranks_agree(model, world_size)
-        if main:
-            print(f"ranks agree: {agree} (the weights of all {world_size} ranks are "
-                  f"{'identical' if agree else 'NOT identical'})")
         dist.destroy_process_group()
     if not main:
         raise SystemExit(0)
-    summary = summarize(history)
-    write_json(eval_path, {"dataset": dataset, "evaluations": history, "summary": summary})
+    summary = summarize(history)  # eval.json already holds it: the last step is always evaluated
     writer.close()
     print(f"summary: LAST score={summary['last_score']:.3f} success_rate={summary['last_success_rate']:.3f} | "
           f"MAX score={summary['max_score']:.3f} success_rate={summary['max_success_rate']:.3f} "

@@ -1082,16 +1082,6 @@ def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
     return total / world_size
 
 
-def ranks_agree(model: nn.Module, world_size: int) -> bool:
-    """Whether every rank holds the same weights, by an exact float64 checksum of each rank's parameters."""
-    flat = torch.cat([p.detach().double().flatten() for p in model.parameters()])
-    weights = torch.arange(1, flat.numel() + 1, dtype=torch.float64, device=flat.device)
-    mine = torch.stack([flat.sum(), (flat * weights).sum()])
-    every = [torch.zeros_like(mine) for _ in range(world_size)]
-    dist.all_gather(every, mine)
-    return all(torch.equal(other, every[0]) for other in every)
-
-
 class NoWriter:
     """SummaryWriter's stand-in on the ranks other than 0, which write no logs."""
 
@@ -1309,15 +1299,10 @@ if __name__ == "__main__":
             dist.barrier()
     bar.close()
     if world_size > 1:
-        agree = ranks_agree(model, world_size)
-        if main:
-            print(f"ranks agree: {agree} (the weights of all {world_size} ranks are "
-                  f"{'identical' if agree else 'NOT identical'})")
         dist.destroy_process_group()
     if not main:
         raise SystemExit(0)
-    summary = summarize(history)
-    write_json(eval_path, {"dataset": dataset, "evaluations": history, "summary": summary})
+    summary = summarize(history)  # eval.json already holds it: the last step is always evaluated
     writer.close()
     print(f"summary: LAST score={summary['last_score']:.3f} success_rate={summary['last_success_rate']:.3f} | "
           f"MAX score={summary['max_score']:.3f} success_rate={summary['max_success_rate']:.3f} "

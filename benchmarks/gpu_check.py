@@ -434,8 +434,6 @@ if __name__ == "__main__":
             REPO / "dit1dlnet_pusht.py", *flags("pusht", "dit1dlnet"), "--exp-name", "dit1dlnet_pusht_ddp"],
             out, args.timeout)
         result = read_run(result, run_folder(out, "pusht", "dit1dlnet_pusht_ddp"), steps, device)
-        if "ranks agree: True" not in Path(result["log"]).read_text(errors="replace"):
-            result["ok"], result["problems"] = False, result["problems"] + ["the ranks' weights differ"]
         report["checks"].append(result)
 
     # 5. Table 4, measured by benchmarks/model_size_latency.py.

@@ -27,7 +27,8 @@ What it does
     two or three), with a wider spread of speeds and noise, so that the data is multimodal as the human sets are.
   * An episode ends at the step its last planned task is completed (a task counts once its joints come within
     0.3 of the goal, the env's BONUS_THRESH); only episodes that complete every planned task within 280 steps (the
-    env's step limit) are kept. The expert success rate (kept / attempted) and the wall time are printed and
+    env's step limit; `--max-steps 450`, the official mixed and partial sets' limit, keeps slower ones) are kept.
+    The expert success rate (kept / attempted) and the wall time are printed and
     stored in the metadata.
   * `--validate PATH` checks the layout, resets the env with each episode's seed and replays its actions: every
     episode must complete its tasks again and reproduce its observations.
@@ -114,6 +115,10 @@ class Args:
     """seed of the episodes (attempt i resets the env with seed + i) and of the expert's variations"""
     out: Optional[str] = None
     """dataset folder; default data/minari/dit1dlnet/kitchen-<dataset>-v0 under the repository root"""
+    max_steps: int = 280
+    """an episode is kept only if it completes its planned tasks within this many steps (280: FrankaKitchen-v1's
+    limit and the evaluation's; the official Minari mixed and partial sets allow 450), and the dataset's env_spec
+    gets this step limit"""
     max_attempts: int = 0
     """give up after this many episodes (0: 2 * num_demos + 10)"""
     validate: Optional[str] = None
@@ -376,8 +381,8 @@ PLANS = {"microwave": microwave, "kettle": kettle, "light switch": light_switch,
 # Episodes
 
 
-def make_env():
-    return gym.make(ENV_ID, tasks_to_complete=list(TASKS), max_episode_steps=MAX_STEPS)
+def make_env(max_steps: int = MAX_STEPS):
+    return gym.make(ENV_ID, tasks_to_complete=list(TASKS), max_episode_steps=max_steps)
 
 
 def episode_style(dataset: str, rng: np.random.Generator) -> tuple:
@@ -391,8 +396,9 @@ def episode_style(dataset: str, rng: np.random.Generator) -> tuple:
     return tasks, rng.uniform(0.8, 1.2), 1.0
 
 
-def rollout(env, tasks: list, seed: int, rng: np.random.Generator, speed: float, noise: float) -> tuple:
-    """Run the expert once: (the recorded episode if it completes every planned task within MAX_STEPS, else None;
+def rollout(env, tasks: list, seed: int, rng: np.random.Generator, speed: float, noise: float,
+            max_steps: int = MAX_STEPS) -> tuple:
+    """Run the expert once: (the recorded episode if it completes every planned task within max_steps, else None;
     the step at which each task was completed)."""
     obs, reset_info = env.reset(seed=seed)
     ex = Expert(env, obs, rng, speed, noise)
@@ -407,11 +413,11 @@ def rollout(env, tasks: list, seed: int, rng: np.random.Generator, speed: float,
         for info in plan():
             for task in info["step_task_completions"]:
                 done_at.setdefault(task, len(ex.record))
-            if all(t in done_at for t in tasks) or len(ex.record) >= MAX_STEPS or info["terminated"]:
+            if all(t in done_at for t in tasks) or len(ex.record) >= max_steps or info["terminated"]:
                 break
     except RuntimeError:  # no IK solution (never seen with these plans); counted as a failed attempt
         return None, done_at
-    if not all(t in done_at for t in tasks) or max(done_at.values()) > MAX_STEPS:
+    if not all(t in done_at for t in tasks) or max(done_at.values()) > max_steps:
         return None, done_at
     T = max(done_at.values())  # the episode ends at the step its last planned task completes
     steps = [info for _, info in ex.record[:T]]
@@ -470,7 +476,7 @@ def generate(args: Args):
         raise DatasetError(f"{out / 'data'} already exists; delete it or pass another --out")
     max_attempts = args.max_attempts or 2 * args.num_demos + 10
     rng = np.random.default_rng(args.seed)
-    env = make_env()
+    env = make_env(args.max_steps)
     tmp = out.with_name(out.name + ".tmp")  # renamed on completion, so a crash never leaves a half dataset
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "data").mkdir(parents=True)
@@ -483,7 +489,7 @@ def generate(args: Args):
             tasks, speed, noise = episode_style(args.dataset, rng)
             tasks = list(args.tasks) if args.tasks else tasks
             attempts += 1
-            ep, done_at = rollout(env, tasks, seed, rng, speed, noise)
+            ep, done_at = rollout(env, tasks, seed, rng, speed, noise, args.max_steps)
             for task in tasks:  # per task: completed / planned (a task cut off by the step limit failed)
                 per_task[task][0] += task in done_at
                 per_task[task][1] += 1

@@ -28,6 +28,7 @@ PUSHT = ["dit1dlnet_pusht.py", "diffusion_policy_unet.py", "diffusion_bc.py"]
 DIT_UNET = ["dit1dlnet_pusht.py", "diffusion_policy_unet.py"]  # lines DiffusionBC's one-action window changes
 ROBOMIMIC = ["dit1dlnet_robomimic.py", "diffusion_policy_unet_robomimic.py", "diffusion_bc_robomimic.py"]
 KITCHEN = ["dit1dlnet_kitchen.py", "diffusion_policy_unet_kitchen.py", "diffusion_bc_kitchen.py"]
+KITCHEN_GENERATOR = ["scripts/generate_kitchen_demos.py"]
 PROTOCOLS = ["benchmarks/pusht_protocols.py"]  # Push-T's gym and single initial states, outside the scripts
 FAST = ["tests/test_reference_values.py", "tests/test_pusht_units.py", "tests/test_baselines_units.py"]
 LEARN = ["tests/test_learning.py"]
@@ -144,6 +145,18 @@ MUTANTS = [
     ("Kitchen tasks / 7 counts the episodes with 4 tasks", KITCHEN,
      '"tasks_over_7": float(np.mean(counts / len(ALL_TASKS)))}', '"tasks_over_7": float(np.mean(counts >= 4))}',
      METRICS),
+    ("Kitchen positions observation keeps the joint velocities, not the object positions", KITCHEN,
+     "return np.concatenate([obs[..., :ROBOT_DIM], obs[..., 2 * ROBOT_DIM:2 * ROBOT_DIM + 21]], axis=-1)",
+     "return np.concatenate([obs[..., :ROBOT_DIM], obs[..., ROBOT_DIM:ROBOT_DIM + 21]], axis=-1)",
+     ["tests/test_kitchen.py::test_positions_observation_is_the_simulators_joint_and_object_positions",
+      "tests/test_kitchen.py::test_positions_only_run_learns_and_evaluates_from_30_dims"]),
+    ("Kitchen generator keeps episodes up to 280 steps whatever --max-steps says", KITCHEN_GENERATOR,
+     "ep, done_at = rollout(env, tasks, seed, rng, speed, noise, args.max_steps)",
+     "ep, done_at = rollout(env, tasks, seed, rng, speed, noise)",
+     ["tests/test_kitchen.py::test_max_steps_keeps_only_episodes_that_fit_and_sets_the_env_spec"]),
+    ("Kitchen generator's env_spec keeps 280 steps whatever --max-steps says", KITCHEN_GENERATOR,
+     "env = make_env(args.max_steps)", "env = make_env()",
+     ["tests/test_kitchen.py::test_max_steps_keeps_only_episodes_that_fit_and_sets_the_env_spec"]),
 ]
 
 
@@ -194,7 +207,7 @@ def main():
         for i in chosen:
             what, scripts, old, new, tests = MUTANTS[i - 1]
             # every script that holds the line: the named ones must, and their twins get the same bug
-            targets = [t for t in PUSHT + ROBOMIMIC + KITCHEN + PROTOCOLS if (root / t).read_text().count(old) == 1]
+            targets = [t for t in PUSHT + ROBOMIMIC + KITCHEN + PROTOCOLS + KITCHEN_GENERATOR if (root / t).read_text().count(old) == 1]
             if not set(scripts) <= set(targets):
                 sys.exit(f"mutant {i}: the line is not in {', '.join(sorted(set(scripts) - set(targets)))} "
                          f"exactly once: {old}")

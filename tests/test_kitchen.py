@@ -132,6 +132,23 @@ def test_generator_rejects_tasks_it_has_no_expert_for(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+def test_max_steps_keeps_only_episodes_that_fit_and_sets_the_env_spec(dataset, tmp_path):
+    """--max-steps filters the attempts by their length and becomes the dataset's step limit: the fixture's light
+    switch episodes are kept under their own length plus 10, with that limit in the env_spec, and fail under one step
+    less than the shorter one (the same seed, the same episode)."""
+    lengths = [len(e["actions"]) for e in episodes(dataset)]
+    fits = generate(["--num-demos", "1", "--tasks", "light switch", "--max-steps", lengths[0] + 10,
+                     "--out", tmp_path / "fits"])
+    assert fits.returncode == 0, fits.stdout + fits.stderr
+    metadata = json.loads((tmp_path / "fits" / "data" / "metadata.json").read_text())
+    assert json.loads(metadata["env_spec"])["max_episode_steps"] == lengths[0] + 10
+    assert metadata["total_steps"] == lengths[0]
+    short = generate(["--num-demos", "1", "--max-attempts", "1", "--tasks", "light switch", "--max-steps",
+                      lengths[0] - 1, "--out", tmp_path / "short"])
+    assert short.returncode == 2 and "error: only 0 of 1 demos succeeded within 1 attempts" in short.stderr
+    assert not (tmp_path / "short" / "data").exists()
+
+
 def test_joint_targets_are_the_envs_own_servo_commands(kit, dataset):
     """infos/joint_target is MuJoCo's ctrl after each step (an independent record of what the env did with the
     action); the script's position targets q_obs + 2 dt a equal it wherever the env's joint-limit clip is inactive,
@@ -148,6 +165,28 @@ def test_joint_targets_are_the_envs_own_servo_commands(kit, dataset):
         np.testing.assert_allclose(kit.policy_to_env_action(target, obs, "position"), a, atol=1e-12)
         np.testing.assert_array_equal(kit.env_to_policy_action(a, obs, "velocity"), a)
         assert kit.DT == 0.08 and kit.policy_to_env_action(obs[:, :9] + 1.0, obs, "position").max() == 1.0
+
+
+def test_positions_observation_is_the_simulators_joint_and_object_positions(kit):
+    """--obs-type positions keeps, of FrankaKitchen-v1's 59-dim observation, exactly MuJoCo's qpos: the 9 robot
+    joints and the 21 object joints (read here from the simulator itself, with the observation noise off)."""
+    import gymnasium as gym
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    env = gym.make("FrankaKitchen-v1", robot_noise_ratio=0.0, object_noise_ratio=0.0)
+    try:
+        obs = env.reset(seed=0)[0]["observation"]
+        for _ in range(3):
+            obs = env.step(env.action_space.sample())[0]["observation"]
+        qpos, qvel = env.unwrapped.data.qpos, env.unwrapped.data.qvel
+        assert obs.shape == (kit.OBS_DIM,) and qpos.shape == (30,)
+        np.testing.assert_array_equal(kit.policy_obs(obs, "positions"), qpos)
+        np.testing.assert_array_equal(kit.policy_obs(obs[None, None], "positions"), qpos[None, None])
+        assert np.abs(qvel).max() > 0  # the velocities it drops are not zero
+        assert kit.policy_obs(obs, "full") is obs
+    finally:
+        env.close()
 
 
 @pytest.fixture
@@ -386,3 +425,31 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, 
     assert np.abs(np.array(final_obs[0]) - np.array(final_obs[1])).max() > 1e-6
     videos = list((eval_dir / "videos").glob("*.mp4")) if (eval_dir / "videos").exists() else []
     assert [v.name for v in videos] == ["episode_100000.mp4"] or "no offscreen renderer works" in proc.stderr
+
+
+def test_positions_only_run_learns_and_evaluates_from_30_dims(kit, dataset, tmp_path):
+    """A run with --obs-type positions builds its network and normalizer on the 30 position dims of the data (the
+    same columns taken here by index) and evaluates from them; eval-only takes the observation type from the
+    checkpoint and reproduces the run's last evaluation."""
+    proc = run(["--dataset-path", dataset, "--seed", "5", "--save-model", "--obs-type", "positions",
+                "--total-steps", "2"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "(obs 2x30, action 9, " in proc.stdout
+    run_dir = only_run_dir(tmp_path)
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert ckpt["args"]["obs_type"] == "positions"
+    data = kit.load_minari_hdf5(str(dataset / "data" / "main_data.hdf5"))
+    windows = kit.make_windows(data["episode_ends"], np.arange(2), ckpt["args"]["horizon"], 1, 7)
+    positions = data["obs"][:, list(range(9)) + list(range(18, 39))]
+    fitted = kit.Normalizer.fit(torch.as_tensor(positions[np.unique(windows)]))
+    assert torch.equal(ckpt["normalizer"]["obs"]["low"], fitted.low)
+    assert torch.equal(ckpt["normalizer"]["obs"]["high"], fitted.high)
+    report = json.loads((run_dir / "eval.json").read_text())
+    assert len(report["evaluations"][-1]["final_obs"][0]) == 59  # the env's own observation is kept
+    elsewhere = tmp_path / "eval"
+    elsewhere.mkdir()
+    proc = run(["--eval-only", "--checkpoint", run_dir / "checkpoint.pt"], cwd=elsewhere)
+    assert proc.returncode == 0, proc.stderr
+    evaluated = json.loads((only_run_dir(elsewhere) / "eval.json").read_text())["evaluations"][0]
+    assert evaluated["final_obs"] == report["evaluations"][-1]["final_obs"]
+    assert evaluated["tasks"] == report["evaluations"][-1]["tasks"]

@@ -133,7 +133,7 @@ def test_every_shared_definition_is_identical_unless_allowed(defs):
                  "check_resumable", "DiT1dLnet", "DiTBlock", "ChiResidualBlock", "RobosuiteVectorEnv", "env_worker",
                  "make_env", "load_robomimic_hdf5", "delta_to_absolute_actions", "__main__", "KitchenVectorEnv",
                  "load_minari_hdf5", "task_metrics", "data_roots", "read_array", "init_distributed", "global_mean",
-                 "ranks_agree", "NoWriter", "log_evaluation", "dataset_identity"):
+                 "NoWriter", "log_evaluation", "dataset_identity"):
         assert must in compared, must
 
 
