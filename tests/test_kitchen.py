@@ -299,6 +299,17 @@ def test_a_damaged_dataset_is_one_clean_error_line(dataset, tmp_path, damage, me
     assert not (tmp_path / "runs").exists()
 
 
+def test_positions_need_the_59_dim_observation(dataset, tmp_path):
+    """--obs-type positions picks columns of FrankaKitchen-v1's 59: a narrower observation is one clean error line."""
+    def narrow(f):
+        for name in ("episode_0", "episode_1"):
+            _replace(f, f"{name}/observations/observation", f[f"{name}/observations/observation"][:, :40])
+    path = damaged_copy(dataset, tmp_path / "narrow", narrow)
+    proc = run(["--dataset-path", path, "--obs-type", "positions"], cwd=tmp_path, inline=True)
+    assert_clean_error(proc, "has 40-dim observations, not FrankaKitchen-v1's 59", "--obs-type positions")
+    assert not (tmp_path / "runs").exists()
+
+
 def test_not_a_dataset_and_no_dataset_anywhere(tmp_path):
     bogus = tmp_path / "bogus"
     (bogus / "data").mkdir(parents=True)
