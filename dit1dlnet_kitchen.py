@@ -415,9 +415,10 @@ def load_minari_hdf5(path: str, action_space: str = "position") -> dict:
             observation = read_array(f[name], "observations/observation", path, name)
             if action.ndim != 2 or action.shape[1] != ROBOT_DIM or len(action) == 0:
                 raise UserError(f"{path}: '{name}/actions' has shape {action.shape}, expected (T, {ROBOT_DIM})")
-            if observation.ndim != 2 or len(observation) != len(action) + 1 or observation.shape[1] < ROBOT_DIM:
+            if observation.ndim != 2 or observation.shape != (len(action) + 1, OBS_DIM):
                 raise UserError(f"{path}: '{name}/observations/observation' has shape {observation.shape}, expected "
-                                f"({len(action) + 1}, D): one row per action and the final one")
+                                f"({len(action) + 1}, {OBS_DIM}): one row per action and the final one, "
+                                f"FrankaKitchen-v1's {OBS_DIM} dims")
             for key, value in (("actions", action), ("observations/observation", observation)):
                 if not np.isfinite(value).all():
                     raise UserError(f"{path}: '{name}/{key}' contains NaN or inf values; the dataset is corrupt")
@@ -441,9 +442,6 @@ def load_dataset(args) -> dict:
     env_args the evaluation env is built from."""
     path = locate_dataset(args)
     data = load_minari_hdf5(path, args.action_space)
-    if args.obs_type == "positions" and data["obs"].shape[1] != OBS_DIM:
-        raise UserError(f"{path} has {data['obs'].shape[1]}-dim observations, not FrankaKitchen-v1's {OBS_DIM}; "
-                        f"--obs-type positions needs those")
     return {**data, "obs": policy_obs(data["obs"], args.obs_type), "source": dataset_identity(path)}
 
 

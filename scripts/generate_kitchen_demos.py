@@ -28,8 +28,7 @@ What it does
   * An episode ends at the step its last planned task is completed (a task counts once its joints come within
     0.3 of the goal, the env's BONUS_THRESH); only episodes that complete every planned task within 280 steps (the
     env's step limit; `--max-steps 450`, the official mixed and partial sets' limit, keeps slower ones) are kept.
-    The expert success rate (kept / attempted) and the wall time are printed and
-    stored in the metadata.
+    The expert success rate (kept / attempted) and the wall time are printed and stored in the metadata.
   * `--validate PATH` checks the layout, resets the env with each episode's seed and replays its actions: every
     episode must complete its tasks again and reproduce its observations.
 

@@ -207,7 +207,8 @@ def main():
         for i in chosen:
             what, scripts, old, new, tests = MUTANTS[i - 1]
             # every script that holds the line: the named ones must, and their twins get the same bug
-            targets = [t for t in PUSHT + ROBOMIMIC + KITCHEN + PROTOCOLS + KITCHEN_GENERATOR if (root / t).read_text().count(old) == 1]
+            targets = [t for t in PUSHT + ROBOMIMIC + KITCHEN + PROTOCOLS + KITCHEN_GENERATOR
+                       if (root / t).read_text().count(old) == 1]
             if not set(scripts) <= set(targets):
                 sys.exit(f"mutant {i}: the line is not in {', '.join(sorted(set(scripts) - set(targets)))} "
                          f"exactly once: {old}")

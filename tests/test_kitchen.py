@@ -286,6 +286,8 @@ def _replace(f, key, value):
      ["'episode_0/actions' has shape", "expected (T, 9)"]),
     (lambda f: _replace(f, "episode_1/observations/observation", f["episode_1/observations/observation"][:-2]),
      None, ["'episode_1/observations/observation' has shape", "one row per action and the final one"]),
+    (lambda f: _replace(f, "episode_0/observations/observation", f["episode_0/observations/observation"][:, :40]),
+     None, ["'episode_0/observations/observation' has shape", "FrankaKitchen-v1's 59 dims"]),
     (lambda f: f["episode_0/actions"].__setitem__((3, 2), np.nan), None, ["'episode_0/actions' contains NaN"]),
     (lambda f: f["episode_1"].__delitem__("actions"), None, ["has no 'episode_1/actions'"]),
     (None, lambda m: m.__setitem__("env_spec", json.dumps({"id": "HalfCheetah-v5", "kwargs": {}})),
@@ -296,17 +298,6 @@ def test_a_damaged_dataset_is_one_clean_error_line(dataset, tmp_path, damage, me
     path = damaged_copy(dataset, tmp_path / "damaged", damage, metadata)
     proc = run(["--dataset-path", path], cwd=tmp_path, inline=True)
     assert_clean_error(proc, *fragments)
-    assert not (tmp_path / "runs").exists()
-
-
-def test_positions_need_the_59_dim_observation(dataset, tmp_path):
-    """--obs-type positions picks columns of FrankaKitchen-v1's 59: a narrower observation is one clean error line."""
-    def narrow(f):
-        for name in ("episode_0", "episode_1"):
-            _replace(f, f"{name}/observations/observation", f[f"{name}/observations/observation"][:, :40])
-    path = damaged_copy(dataset, tmp_path / "narrow", narrow)
-    proc = run(["--dataset-path", path, "--obs-type", "positions"], cwd=tmp_path, inline=True)
-    assert_clean_error(proc, "has 40-dim observations, not FrankaKitchen-v1's 59", "--obs-type positions")
     assert not (tmp_path / "runs").exists()
 
 
