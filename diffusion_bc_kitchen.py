@@ -21,7 +21,6 @@ is (p1 + p2 + p3 + p4) / 4 (eval.json also gives Diffusion Policy's metric, the 
 # ---------------------------------------------------------------------------------------------------------- imports
 import contextlib
 import copy
-import datetime
 import io
 import json
 import math
@@ -37,10 +36,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
+import gymnasium as gym
 import h5py
 import numpy as np
 import torch
-import torch.distributed as dist
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
@@ -135,10 +134,6 @@ class Args:
     """step limit of an evaluation episode (FrankaKitchen-v1's, and the D4RL/Diffusion Policy protocol's: 280)"""
     video_episodes: int = 3
     """with --capture-video, how many of the first evaluation episodes to record"""
-    eval_only: bool = False
-    """evaluate --checkpoint and exit (no dataset needed)"""
-    checkpoint: Optional[str] = None
-    """checkpoint to evaluate with --eval-only"""
     resume: Optional[str] = None
     """continue training from this checkpoint (pass the same flags as the original run)"""
     keep_checkpoints: bool = False
@@ -201,19 +196,11 @@ def policy_to_env_action(action: np.ndarray, obs: np.ndarray, action_space: str)
     return np.clip(action, -1.0, 1.0)
 
 
-def dims_of(data: Optional[dict], ckpt: Optional[dict]) -> tuple:
-    """(obs_dim, action_dim) of the policy: from the dataset, or from the checkpoint's normalizer without one."""
-    if data is not None:
-        return data["obs"].shape[1], data["action"].shape[1]
-    return ckpt["normalizer"]["obs"]["low"].numel(), ckpt["normalizer"]["action"]["low"].numel()
-
-
 def make_env(env_args: dict, max_episode_steps: int, render: bool = False):
     """FrankaKitchen-v1 as the dataset's env_spec builds it (its noise settings), but with all 7 tasks to complete, so
     that every task the policy completes counts, and our own step limit. Completed tasks stay completed
     (remove_task_when_completed), as in D4RL."""
     with contextlib.redirect_stderr(io.StringIO()):  # its import prints a notice about the Adroit envs' rewards
-        import gymnasium as gym
         import gymnasium_robotics
     gym.register_envs(gymnasium_robotics)
     warnings.filterwarnings("ignore", message=".*share an object")  # the env checker: the constant goal dict
@@ -222,128 +209,101 @@ def make_env(env_args: dict, max_episode_steps: int, render: bool = False):
     return gym.make(env_args["env_name"], max_episode_steps=max_episode_steps, **video, **kwargs)
 
 
-def env_worker(pipe, env_args: dict, max_episode_steps: int, render: bool):
-    """One kitchen env in its own process, driven through a pipe.
-
-    Commands: ("reset", (seed, record)), ("step", (action (9,), record)), ("close", None). Each reply is a dict with
-    the observation, the tasks completed so far in the episode (in order), a frame when recording, and the error of
-    a command that raised: a simulator error is reported, never raised, and the env is rebuilt at the next reset.
-    `render_error` says, at the first reset, why no offscreen renderer could be made.
-    """
+def make_eval_env(env_args: dict, max_episode_steps: int, render: bool = False):
+    """make_env for gymnasium's vector envs: its observation is FrankaKitchen-v1's 59-dim `observation` alone."""
     if render:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, unless the user chose a backend
-    env = None
-    while True:
-        command, value = pipe.recv()
-        if command == "close":
-            if env is not None:
-                env.close()  # frees the offscreen renderer's context while it still exists
-            break
-        reply = {"obs": None, "tasks": [], "frame": None, "error": None, "render_error": None}
-        try:
-            if command == "reset":
-                seed, record = value
-                if env is None and render:
-                    try:  # the first env with video: check that an offscreen renderer works
-                        env = make_env(env_args, max_episode_steps, render=True)
-                        env.reset(seed=seed)
-                        env.render()
-                    except Exception as exc:  # no EGL/OSMesa: go on without video
-                        render, env = False, None
-                        reply["render_error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
-                if env is None:
-                    env = make_env(env_args, max_episode_steps)
-                obs, info = env.reset(seed=seed)  # the seed draws the episode's observation noise
-            else:
-                action, record = value
-                obs, _, _, _, info = env.step(action)
-            reply["obs"] = np.asarray(obs["observation"], dtype=np.float32)
-            reply["tasks"] = list(info["episode_task_completions"])
-            if record and render:
-                reply["frame"] = env.render()
-        except Exception as exc:
-            reply["error"] = f"{type(exc).__name__}: {exc}".splitlines()[0] if str(exc) else type(exc).__name__
-            env = None  # rebuilt at the next reset
-        pipe.send(reply)
+    return gym.wrappers.TransformObservation(make_env(env_args, max_episode_steps, render),
+                                             lambda obs: np.asarray(obs["observation"], dtype=np.float32),
+                                             gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32))
 
 
-class KitchenVectorEnv:
-    """`num_envs` kitchen envs, each in its own subprocess (MuJoCo steps in parallel), stepped through pipes.
+class EpisodeGuard(gym.Wrapper):
+    """Per-episode behaviour of an evaluation env, inside its vector env's worker process.
 
-    Only the envs named in a call are stepped, so finished episodes cost nothing. A worker that dies (each holds
-    about 0.3 GB) or hangs is restarted and its episode reported as an error.
+    A simulator error in reset or step ends that episode as a failure: the step reports terminated, the last good
+    observation and the error in info["error"] (the vector env's other episodes go on). Once an episode has ended
+    (terminated, truncated or an error), step returns that last step again without stepping the simulator, so the
+    finished episodes of a round cost nothing until the next reset (the vector env runs with autoreset disabled).
     """
-    REPLY_TIMEOUT_S = 300  # far above a step (ms) or a reset that builds the env (seconds): the worker has hung
 
-    def __init__(self, num_envs: int, env_args: dict, max_episode_steps: int, num_render: int = 0):
-        # forkserver: workers fork from a clean server process, not from this one with its torch and logging threads
-        self.context = mp.get_context("forkserver")
-        self.env_args, self.max_episode_steps, self.num_render = env_args, max_episode_steps, num_render
-        self.pipes, self.procs = [None] * num_envs, [None] * num_envs
-        for i in range(num_envs):
-            self._start(i)
+    def reset(self, *, seed=None, options=None):
+        try:
+            obs, info = self.env.reset(seed=seed, options=options)
+            self.last, self.ended = (obs, 0.0, False, False, info), False
+        except Exception as exc:
+            obs, info = np.zeros(self.observation_space.shape, self.observation_space.dtype), {"error": describe(exc)}
+            self.last, self.ended = (obs, 0.0, True, False, info), True
+        return obs, info
 
-    def _start(self, i: int):
-        parent, child = self.context.Pipe()
-        proc = self.context.Process(target=env_worker, args=(child, self.env_args, self.max_episode_steps,
-                                                             i < self.num_render), daemon=True)
-        proc.start()
-        child.close()
-        self.pipes[i], self.procs[i] = parent, proc
+    def step(self, action):
+        if self.ended:
+            return self.last
+        try:
+            self.last = self.env.step(action)
+        except Exception as exc:
+            self.last = (self.last[0], 0.0, True, False, {"error": describe(exc)})
+        self.ended = self.last[2] or self.last[3]
+        return self.last
 
-    def _call(self, commands: dict) -> dict:
-        """{env index: (command, value)} -> {env index: reply}, all envs working at once."""
-        failed = {}  # env index -> the exception that showed its process is gone
-        for i, command in commands.items():
-            try:
-                self.pipes[i].send(command)
-            except (BrokenPipeError, ConnectionError, EOFError) as exc:
-                failed[i] = type(exc).__name__
-        replies = {}
-        for i in commands:
-            if i not in failed:
-                try:
-                    if self.pipes[i].poll(self.REPLY_TIMEOUT_S):
-                        replies[i] = self.pipes[i].recv()
-                        continue
-                    failed[i] = f"no reply within {self.REPLY_TIMEOUT_S} s"
-                except (BrokenPipeError, ConnectionError, EOFError) as exc:
-                    failed[i] = type(exc).__name__
-            replies[i] = {"obs": None, "tasks": [], "frame": None, "render_error": None,
-                          "error": f"the env process stopped ({failed[i]}) and was restarted; if the machine ran "
-                                   f"out of memory, lower --num-envs"}
-            self.procs[i].kill()
-            self._start(i)
-        return replies
+    def render(self):
+        try:
+            return self.env.render()
+        except Exception:  # a frame less in the video is no reason to lose the episode
+            return None
 
-    def reset(self, seeds: dict, record: set) -> dict:
-        return self._call({i: ("reset", (seed, i in record)) for i, seed in seeds.items()})
 
-    def step(self, actions: dict, record: set) -> dict:
-        return self._call({i: ("step", (action, i in record)) for i, action in actions.items()})
+def describe(exc: Exception) -> str:
+    """An exception in one line: its type and the first line of its message."""
+    return f"{type(exc).__name__}: {exc}".splitlines()[0] if str(exc) else type(exc).__name__
 
-    def close(self):
-        for pipe, proc in zip(self.pipes, self.procs):
-            try:
-                pipe.send(("close", None))
-            except (BrokenPipeError, ConnectionError):
-                pass
-            proc.join(timeout=10)
-            if proc.is_alive():
-                proc.kill()
-            pipe.close()
+
+# Far above a step (ms) or a reset that builds the env (seconds): a worker that takes this long has hung.
+REPLY_TIMEOUT_S = 300
+
+
+def vector_call(envs, method: str, *args, **kwargs):
+    """envs.reset(...) or envs.step(...) of a gymnasium AsyncVectorEnv, with a deadline. A worker process that
+    died (each holds a simulator: the out-of-memory killer may pick one) or hangs ends the evaluation with one
+    line; the run's checkpoint of this step was written before the evaluation, so --resume evaluates it again."""
+    try:
+        getattr(envs, f"{method}_async")(*args, **kwargs)
+        return getattr(envs, f"{method}_wait")(timeout=REPLY_TIMEOUT_S)
+    except (EOFError, OSError, mp.TimeoutError) as exc:
+        envs.close(terminate=True)
+        raise UserError(f"an evaluation env process stopped or hung in {method} ({describe(exc)}); if the machine ran "
+                        f"out of memory, lower --num-envs")
+
+
+def take_errors(info: dict, seeds: list, stepped: np.ndarray, errors: dict) -> np.ndarray:
+    """(n,) which of the `stepped` episodes of a round (seeds) ended in a simulator error at this reset or step of
+    the vector env (its infos, EpisodeGuard's "error"); each error is kept by its episode's seed, and printed."""
+    if "error" not in info:
+        return np.zeros_like(stepped)
+    error = info["_error"][:len(seeds)] & stepped
+    for i in np.flatnonzero(error):
+        errors[str(seeds[i])] = info["error"][i]
+        tqdm.write(f"episode seed {seeds[i]}: simulator error ({info['error'][i]}); the episode ends here")
+    return error
+
+
+def record_frames(envs, frames: dict, stepped: np.ndarray):
+    """Append the current frame of each recorded env (frames: env index -> frames) whose episode this step moved."""
+    if frames:
+        rendered = envs.call("render")
+        if any(rendered[i] is None for i in frames):  # EpisodeGuard.render's answer where rendering fails
+            tqdm.write("no offscreen renderer works in the env processes; continuing without video (try "
+                       "MUJOCO_GL=egl or MUJOCO_GL=osmesa)")
+            frames.clear()
+        for i in frames:
+            if stepped[i]:
+                frames[i].append(rendered[i])
 
 
 # ------------------------------------------------------------------------------------------------------------- data
 def data_roots() -> list:
-    """Where datasets are looked for, in order: data/ and ../shared/data/, beside the current directory and beside
-    this file."""
-    roots = []
-    for base in (Path.cwd(), Path(__file__).resolve().parent):
-        for root in (base / "data", base.parent / "shared" / "data"):
-            if root not in roots:
-                roots.append(root)
-    return roots
+    """Where datasets are looked for: data/ in the current directory, then data/ beside this file."""
+    return list(dict.fromkeys([Path.cwd() / "data", Path(__file__).resolve().parent / "data"]))
 
 
 def locate_dataset(args: Args) -> str:
@@ -655,33 +615,6 @@ class DDPM:
 
 
 # ------------------------------------------------------------------------------------------------------- evaluation
-def take_replies(replies: dict, seeds: list, obs: np.ndarray, done: np.ndarray, tasks: list, frames: dict,
-                 errors: dict) -> int:
-    """Take the envs' replies into a round's arrays, in place: new observations, the tasks completed so far, and
-    frames of the recorded envs; completing all 7 tasks ends an episode, and an error ends it with the tasks it had.
-    Returns how many episodes ended."""
-    ended = 0
-    for i, reply in replies.items():
-        if reply["render_error"] is not None and frames:
-            tqdm.write(f"no offscreen renderer works ({reply['render_error']}); continuing without video "
-                       f"(try MUJOCO_GL=egl or MUJOCO_GL=osmesa)")
-            frames.clear()
-        if reply["error"] is not None:
-            errors[str(seeds[i])] = reply["error"]
-            tqdm.write(f"episode seed {seeds[i]}: simulator error ({reply['error']}); it keeps the tasks it had")
-            done[i] = True
-            ended += 1
-            continue
-        obs[i] = reply["obs"]
-        tasks[i] = list(dict.fromkeys(reply["tasks"]))  # each task once, in the order it was first completed
-        if reply["frame"] is not None and i in frames:
-            frames[i].append(reply["frame"])
-        if len(tasks[i]) == len(ALL_TASKS):
-            done[i] = True
-            ended += 1
-    return ended
-
-
 def task_metrics(tasks: list) -> dict:
     """Per-episode completed task lists -> p_i, the fraction of episodes that completed at least i distinct tasks
     (i = 1..7), the paper's score (p1 + p2 + p3 + p4) / 4, and Diffusion Policy's metric (kitchen_lowdim_runner),
@@ -723,21 +656,26 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
     action_dim = normalizer["action"].scale.numel()
     episode_tasks, chunk_ms, errors, final_obs = [], [], {}, []
     num_render = min(num_envs, args.video_episodes) if video_dir else 0
-    envs = KitchenVectorEnv(num_envs, env_args, args.max_episode_steps, num_render)
+    envs = gym.vector.AsyncVectorEnv(  # MuJoCo steps in parallel, one worker process per env
+        [lambda render=i < num_render: EpisodeGuard(make_eval_env(env_args, args.max_episode_steps, render))
+         for i in range(num_envs)],
+        context="forkserver", autoreset_mode=gym.vector.AutoresetMode.DISABLED)  # forkserver: not a fork of torch
     bar = tqdm(total=args.eval_episodes, desc=desc, leave=False)
     for first in range(0, args.eval_episodes, num_envs):
         round_seeds = seeds[first:first + num_envs]
         n = len(round_seeds)
         frames = {i: [] for i in range(min(n, num_render)) if first + i < args.video_episodes}  # recorded envs
-        done = np.zeros(n, dtype=bool)
+        # a short last round leaves its other envs ended, so they are not stepped
+        state, info = vector_call(envs, "reset", seed=round_seeds + [None] * (num_envs - n),
+                                  options={"reset_mask": np.arange(num_envs) < n} if n < num_envs else None)
+        done = take_errors(info, round_seeds, np.ones(n, dtype=bool), errors)  # (n,)
         tasks = [[] for _ in range(n)]
-        obs = np.zeros((n, OBS_DIM), dtype=np.float32)  # (n, 59): the env's observations
-        replies = envs.reset(dict(enumerate(round_seeds)), set(frames))
-        bar.update(take_replies(replies, round_seeds, obs, done, tasks, frames, errors))
-        history = np.repeat(obs[:, None], args.obs_steps, axis=1)  # (n, To, Do)
+        bar.update(int(done.sum()))
+        record_frames(envs, frames, ~done)
+        history = np.repeat(state[:n, None], args.obs_steps, axis=1)  # (n, To, 59): the env's observations
         t = 0
         while t < args.max_episode_steps and not done.all():
-            live = np.flatnonzero(~done)  # only the unfinished episodes are planned and stepped
+            live = np.flatnonzero(~done)  # only the unfinished episodes are planned
             start = time.perf_counter()
             policy_history = policy_obs(history[live], args.obs_type)  # (L, To, Do)
             obs_t = normalizer["obs"].normalize(torch.as_tensor(policy_history, device=device))
@@ -750,11 +688,19 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
             chunk_ms.append((time.perf_counter() - start) * 1000)
             executed = chunk[:, :args.action_steps]  # (L, Ta, 9)
             for j in range(args.action_steps):
-                obs = history[:, -1].copy()  # finished episodes keep their last observation
-                actions = {i: policy_to_env_action(executed[k, j].astype(np.float64), obs[i], args.action_space)
-                           for k, i in enumerate(live) if not done[i]}
-                replies = envs.step(actions, set(frames))
-                bar.update(take_replies(replies, round_seeds, obs, done, tasks, frames, errors))
+                stepped = ~done  # the episodes this step moves on
+                actions = np.zeros((num_envs, ROBOT_DIM))  # an ended episode's env ignores its action
+                actions[np.flatnonzero(stepped)] = policy_to_env_action(
+                    executed[stepped[live], j].astype(np.float64), history[stepped, -1], args.action_space)
+                state, _, _, _, info = vector_call(envs, "step", actions)
+                error = take_errors(info, round_seeds, stepped, errors)
+                for i in np.flatnonzero(stepped & ~error):
+                    tasks[i] = list(dict.fromkeys(info["episode_task_completions"][i]))  # each once, in order
+                obs = np.where((stepped & ~error)[:, None], state[:n], history[:, -1])  # the ended keep their last
+                ended = stepped & (error | np.array([len(t) == len(ALL_TASKS) for t in tasks]))
+                done |= ended
+                bar.update(int(ended.sum()))
+                record_frames(envs, frames, stepped)
                 history = np.concatenate([history[:, 1:], obs[:, None]], axis=1)
                 t += 1
                 if t >= args.max_episode_steps or done.all():
@@ -789,7 +735,6 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
             "inference_ms_batch": float(np.median(chunk_ms)),
             "inference_ms_batch1": float(np.median(single_ms[1:]))}
 
-
 def summarize(history: list) -> dict:
     """The paper's LAST (final evaluation) and MAX (best of the last 10 evaluations)."""
     last, window = history[-1], history[-10:]
@@ -804,16 +749,13 @@ def log_evaluation(writer, result: dict, step: int):
         writer.add_scalar(f"eval/{key}", result[key], step)
 
 
-# ------------------------------------------------------------------------ infrastructure: errors, checkpoints, torchrun
+# --------------------------------------------------------------------------------- infrastructure: errors, checkpoints
 class UserError(Exception):
     """A problem with the user's input: reported as one line, without a traceback."""
 
 
 def fail(message: str):
-    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank fails alike; rank 0 says why
-        print(f"error: {message}", file=sys.stderr)
-    else:  # torchrun stops every rank once one exits: the others wait, so rank 0 gets to print before it is stopped
-        time.sleep(10)
+    print(f"error: {message}", file=sys.stderr)
     raise SystemExit(2)
 
 
@@ -842,20 +784,13 @@ def check_args(args: Args):
             raise UserError(message)
 
 
-def check_run_args(args, world_size: int):
-    """The flags of checkpoints and torchrun, the same in every script."""
-    if args.eval_only and args.checkpoint is None:
-        raise UserError("--eval-only needs --checkpoint PATH")
-    if args.eval_only and args.resume is not None:
-        raise UserError("--eval-only and --resume exclude each other; pass --checkpoint PATH with --eval-only")
-    for flag, path in (("--checkpoint", args.checkpoint), ("--resume", args.resume)):
-        if path is not None and not os.path.isfile(path):
-            raise UserError(f"{flag} {path} does not exist")
-    if args.batch_size % world_size != 0:
-        raise UserError(f"--batch-size {args.batch_size} does not split into {world_size} equal slices, one per "
-                        f"torchrun process; use a multiple of {world_size}")
-    if args.eval_only and world_size > 1:
-        raise UserError("--eval-only runs in one process: start it with python, not torchrun")
+def check_run_args(args):
+    """One run is one process on one device, and --resume names a file: the same in every script."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise UserError("a run is one process on one device: start it with python, not torchrun; to use several GPUs, "
+                        "spread runs over them with benchmarks/paper_grid.py --local --gpus 0,1,... or --slurm")
+    if args.resume is not None and not os.path.isfile(args.resume):
+        raise UserError(f"--resume {args.resume} does not exist")
 
 
 def write_json(path: str, payload):
@@ -901,55 +836,16 @@ def check_resumable(args: Args, ckpt: dict, path: str):
         raise UserError(f"{path} was saved on {saved_on}; resume it on {saved_on} too")
 
 
-# `torchrun --nproc-per-node N <script>.py ...` trains with DistributedDataParallel: every rank draws the same global
-# batch (window indices, noise, diffusion steps) from the same seeded generator and trains on its own slice, so the
-# averaged gradient is the full batch's and N ranks train as one process would, up to float rounding. Rank 0 alone
-# evaluates and writes logs, eval.json, videos and checkpoints while the others wait.
-def init_distributed(args, world_size: int) -> tuple:
-    """(rank, device). Under torchrun this joins the process group, NCCL on GPUs (one per rank) and gloo on CPUs."""
-    cuda = torch.cuda.is_available() and args.cuda
-    if world_size == 1:
-        return 0, torch.device("cuda" if cuda else "cpu")
-    device = torch.device("cuda", int(os.environ["LOCAL_RANK"])) if cuda else torch.device("cpu")
-    if cuda:
-        torch.cuda.set_device(device)
-    # the other ranks wait while rank 0 evaluates: allow that far longer than the default timeout
-    dist.init_process_group("nccl" if cuda else "gloo", timeout=datetime.timedelta(hours=2))
-    return dist.get_rank(), device
-
-
-def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
-    """The mean of a scalar over the ranks (the value itself in a plain run)."""
-    if world_size == 1:
-        return value.detach()
-    total = value.detach().clone()
-    dist.all_reduce(total)
-    return total / world_size
-
-
-class NoWriter:
-    """SummaryWriter's stand-in on the ranks other than 0, which write no logs."""
-
-    def __getattr__(self, name):
-        return lambda *args, **kwargs: None
-
-
 # ------------------------------------------------------------------------------------------------------------- main
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))  # the processes torchrun started (1 for a plain python run)
     try:
         check_args(args)
-        check_run_args(args, world_size)
-        ckpt = None  # the checkpoint to evaluate or to resume from
-        if args.eval_only or args.resume is not None:
-            ckpt = load_checkpoint(args.checkpoint if args.eval_only else args.resume)
-        if args.eval_only:  # the network comes from the checkpoint, the evaluation settings from the flags
-            for key in ARCH_KEYS:
-                setattr(args, key, ckpt["args"][key])
-        elif ckpt is not None:
+        check_run_args(args)
+        ckpt = None if args.resume is None else load_checkpoint(args.resume)  # the checkpoint to resume from
+        if ckpt is not None:
             check_resumable(args, ckpt, args.resume)
-        data = None if args.eval_only else load_dataset(args)
+        data = load_dataset(args)
     except UserError as exc:
         fail(str(exc))
 
@@ -959,76 +855,53 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.num_threads > 0:
         torch.set_num_threads(args.num_threads)
-    rank, device = init_distributed(args, world_size)
-    main = rank == 0  # only rank 0 prints, evaluates and writes
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     # Data: the whole low-dim dataset lives on the device, normalized; batches are gathered by window index.
-    if args.eval_only:
-        normalizer = {k: Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
-        dataset = ckpt.get("dataset")  # what the checkpoint was trained on
-    else:
-        episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
-        windows = training_windows(data["episode_ends"], episodes, args)  # (W, H) frame indices
-        obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
-        action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
-        used_frames = torch.as_tensor(np.unique(windows), device=device)
-        normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
-                      "action": Normalizer.fit(action_all[used_frames]).to(device)}
-        obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
-        windows = torch.as_tensor(windows, device=device)
-        for key, saved in (ckpt["normalizer"].items() if ckpt is not None else ()):  # before anything is written
-            if not (torch.equal(saved["low"], normalizer[key].low.cpu())
-                    and torch.equal(saved["high"], normalizer[key].high.cpu())):
-                fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
-                     f"the dataset and --max-train-episodes of the original run")
-        dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows)}
-        if main:
-            print(f"dataset: {dataset['path']}: {len(episodes)} episodes, {len(used_frames)} frames, "
-                  f"{len(windows)} windows")
+    episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
+    windows = training_windows(data["episode_ends"], episodes, args)  # (W, H) frame indices
+    obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
+    action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
+    used_frames = torch.as_tensor(np.unique(windows), device=device)
+    normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
+                  "action": Normalizer.fit(action_all[used_frames]).to(device)}
+    obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
+    windows = torch.as_tensor(windows, device=device)
+    for key, saved in (ckpt["normalizer"].items() if ckpt is not None else ()):  # before anything is written
+        if not (torch.equal(saved["low"], normalizer[key].low.cpu())
+                and torch.equal(saved["high"], normalizer[key].high.cpu())):
+            fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with the "
+                 f"dataset and --max-train-episodes of the original run")
+    dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows)}
+    print(f"dataset: {dataset['path']}: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
 
-    if args.resume is not None:
-        run_name = ckpt["args"]["run_name"]  # a resumed run continues in its own folder
-    else:
-        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}" + ("__eval" * args.eval_only)
+    # a resumed run continues in its own folder
+    run_name = ckpt["args"]["run_name"] if ckpt is not None else \
+        f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
-    if main:
-        if args.resume is None and os.path.exists(run_dir):
-            fail(f"{run_dir} already exists; wait a second and start again")
-        os.makedirs(run_dir, exist_ok=True)
+    if ckpt is None and os.path.exists(run_dir):
+        fail(f"{run_dir} already exists; wait a second and start again")
+    os.makedirs(run_dir, exist_ok=True)
     eval_path = os.path.join(run_dir, "eval.json")
     video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
 
-    obs_dim, action_dim = dims_of(data, ckpt)
-    env_args = ckpt["env_args"] if args.eval_only else data["env_args"]  # the evaluation env is built from these
+    obs_dim, action_dim = data["obs"].shape[1], data["action"].shape[1]
+    env_args = data["env_args"]  # the evaluation env is built from these
     model = build_model(args, obs_dim, action_dim).to(device)
     ema = copy.deepcopy(model).requires_grad_(False)  # the evaluated weights
     n_params = sum(p.numel() for p in model.parameters())
     diffusion = DDPM(args.diffusion_steps, device)
-    if main:
-        print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
-              f"action {action_dim}, horizon {args.horizon})" + (f", {world_size} ranks" if world_size > 1 else ""))
-    if args.track and main:
+    print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, action "
+          f"{action_dim}, horizon {args.horizon}) on {device}")
+    if args.track:
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=vars(args), name=run_name, save_code=True)
-    writer = SummaryWriter(run_dir) if main else NoWriter()
+    writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters",
                     "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{k}|{v}|" for k, v in vars(args).items()])))
     writer.add_scalar("charts/num_parameters", n_params, 0)
-
-    if args.eval_only:
-        ema.load_state_dict(ckpt["ema"])
-        eval_start = time.time()
-        result = evaluate(ema, normalizer, diffusion, env_args, args, device, video_dir)
-        result.update(step=ckpt["step"], checkpoint=args.checkpoint, eval_seconds=round(time.time() - eval_start, 1))
-        write_json(eval_path, {"dataset": dataset, "evaluations": [result], "summary": summarize([result])})
-        log_evaluation(writer, result, ckpt["step"])
-        writer.close()
-        print(f"eval-only step={ckpt['step']} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
-              f"({args.eval_episodes} episodes from seed {args.eval_seed}, {result['eval_seconds']:.1f} s, "
-              f"{result['inference_ms_batch1']:.1f} ms per chunk at batch 1) -> {eval_path}")
-        raise SystemExit(0)
 
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, betas=(0.95, 0.999),
                                   weight_decay=args.weight_decay)
@@ -1055,58 +928,20 @@ if __name__ == "__main__":
         if os.path.exists(eval_path):
             with open(eval_path) as f:
                 history = [e for e in json.load(f)["evaluations"] if e["step"] <= step]
-        if main:
-            print(f"resumed {args.resume} at step {step}")
-    kept = (f"the last good checkpoint, step {step}, is kept in {run_dir}/checkpoint.pt" if ckpt is not None else
+        print(f"resumed {args.resume} at step {step}")
+    kept = (f"its checkpoint of step {step} is kept in {run_dir}/checkpoint.pt" if ckpt is not None else
             "no checkpoint was saved" + ("" if args.save_model else "; --save-model keeps one"))
 
     model.train()
-    train_model = model  # what the loss runs: the network, wrapped for DDP and compiled when asked
-    if world_size > 1:
-        from torch.nn.parallel import DistributedDataParallel
-
-        train_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    if args.compile:
-        train_model = torch.compile(train_model, backend=args.compile_backend)
-    part = slice(rank * args.batch_size // world_size, (rank + 1) * args.batch_size // world_size)  # this rank's
+    train_model = torch.compile(model, backend=args.compile_backend) if args.compile else model  # what the loss runs
+    # A checkpoint is written just before its evaluation (which changes no training state), so a run stopped during
+    # an evaluation resumes at that step and evaluates it first.
+    evaluate_now = ckpt is not None and all(e["step"] != step for e in history)
     segment_start, segment_step = time.time(), step  # steps/s is measured between evaluations
-    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True, disable=not main)
-    while step < args.total_steps:
-        # 1. A batch of windows, with its noise and diffusion steps, drawn for the whole batch on every rank.
-        frames = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
-        obs, actions = window_tensors(frames, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
-        noise = torch.randn(actions.shape, generator=generator, device=device)  # (B, H, Da)
-        k = torch.randint(0, args.diffusion_steps, (args.batch_size,), generator=generator, device=device)  # (B,)
-        # 2. The denoising loss of this rank's slice, and its gradient step.
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
-            loss = diffusion.loss(train_model, actions[part], obs[part], noise[part], k[part])
-        mean_loss = global_mean(loss, world_size)  # the whole batch's loss, the same on every rank
-        if not torch.isfinite(mean_loss):
-            bar.close()
-            fail(f"the loss became {mean_loss.item()} at step {step + 1}; lower --learning-rate or check the data "
-                 f"({kept})")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        lr_scheduler.step()
-        step += 1
-        bar.update(1)
-        # 3. The EMA of the weights, which is what gets evaluated.
-        decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy
-        with torch.no_grad():
-            for p_ema, p in zip(ema.parameters(), model.parameters()):
-                p_ema.lerp_(p, 1 - decay)
-            for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. BatchNorm statistics: copied, not averaged
-                b_ema.copy_(b)
-        if step % args.log_every == 0 or step == args.total_steps:
-            sps = (step - segment_step) / (time.time() - segment_start)
-            writer.add_scalar("losses/loss", mean_loss.item(), step)
-            writer.add_scalar("charts/learning_rate", lr_scheduler.get_last_lr()[0], step)
-            writer.add_scalar("charts/SPS", sps, step)
-            bar.set_postfix(loss=f"{mean_loss.item():.4f}", sps=f"{sps:.1f}")
-        # 4. Evaluation and checkpoint, on rank 0 while the others wait.
-        if (step % args.eval_every == 0 or step == args.total_steps) and main:
-            train_seconds += time.time() - segment_start
+    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True)
+    while step < args.total_steps or evaluate_now:
+        # 4. The evaluation of the EMA weights, when step 3 below has asked for one.
+        if evaluate_now:
             eval_start = time.time()
             try:
                 result = evaluate(ema, normalizer, diffusion, env_args, args, device,
@@ -1124,29 +959,56 @@ if __name__ == "__main__":
                               result["inference_ms_batch"], step)
             tqdm.write(f"step={step} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
                        f"inference={result['inference_ms_batch1']:.1f} ms/chunk")
-            if args.save_model:
-                path = os.path.join(run_dir, "checkpoint.pt")
-                save_checkpoint(path, {
-                    "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
-                    "lr_scheduler": lr_scheduler.state_dict(), "step": step,
-                    "rng": {"generator": generator.get_state(), "generator_device": device.type,
-                            "torch": torch.get_rng_state(), "numpy": np.random.get_state(),
-                            "python": random.getstate()},
-                    "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
-                    "script": os.path.basename(__file__), "args": {**asdict(args), "run_name": run_name},
-                    "env_args": env_args, "num_parameters": n_params, "train_seconds": train_seconds,
-                    "dataset": dataset})
-                kept = f"the last good checkpoint, step {step}, is kept in {run_dir}/checkpoint.pt"
-                if args.keep_checkpoints:
-                    shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
-            segment_start, segment_step = time.time(), step
-        if (step % args.eval_every == 0 or step == args.total_steps) and world_size > 1:
-            dist.barrier()
+            evaluate_now, segment_start, segment_step = False, time.time(), step
+            continue
+        # 1. A batch of windows, with its noise and diffusion steps.
+        frames = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
+        obs, actions = window_tensors(frames, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
+        noise = torch.randn(actions.shape, generator=generator, device=device)  # (B, H, Da)
+        k = torch.randint(0, args.diffusion_steps, (args.batch_size,), generator=generator, device=device)  # (B,)
+        # 2. The denoising loss, and its gradient step.
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
+            loss = diffusion.loss(train_model, actions, obs, noise, k)
+        if not torch.isfinite(loss):
+            bar.close()
+            fail(f"the loss became {loss.item()} at step {step + 1}; lower --learning-rate or check the data ({kept})")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        lr_scheduler.step()
+        step += 1
+        bar.update(1)
+        # 3. The EMA of the weights, which is what gets evaluated; at evaluation steps, the checkpoint.
+        decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy
+        with torch.no_grad():
+            for p_ema, p in zip(ema.parameters(), model.parameters()):
+                p_ema.lerp_(p, 1 - decay)
+            for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. BatchNorm statistics: copied, not averaged
+                b_ema.copy_(b)
+        if step % args.log_every == 0 or step == args.total_steps:
+            sps = (step - segment_step) / (time.time() - segment_start)
+            writer.add_scalar("losses/loss", loss.item(), step)
+            writer.add_scalar("charts/learning_rate", lr_scheduler.get_last_lr()[0], step)
+            writer.add_scalar("charts/SPS", sps, step)
+            bar.set_postfix(loss=f"{loss.item():.4f}", sps=f"{sps:.1f}")
+        evaluate_now = step % args.eval_every == 0 or step == args.total_steps
+        if evaluate_now:
+            train_seconds += time.time() - segment_start
+        if evaluate_now and args.save_model:
+            path = os.path.join(run_dir, "checkpoint.pt")
+            save_checkpoint(path, {
+                "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+                "lr_scheduler": lr_scheduler.state_dict(), "step": step,
+                "rng": {"generator": generator.get_state(), "generator_device": device.type,
+                        "torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+                "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
+                "script": os.path.basename(__file__), "args": {**asdict(args), "run_name": run_name},
+                "env_args": env_args, "num_parameters": n_params, "train_seconds": train_seconds,
+                "dataset": dataset})
+            kept = f"its checkpoint of step {step} is kept in {path}; --resume it to go on from there"
+            if args.keep_checkpoints:
+                shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
     bar.close()
-    if world_size > 1:
-        dist.destroy_process_group()
-    if not main:
-        raise SystemExit(0)
     summary = summarize(history)  # eval.json already holds it: the last step is always evaluated
     writer.close()
     print(f"summary: LAST score={summary['last_score']:.3f} success_rate={summary['last_success_rate']:.3f} | "

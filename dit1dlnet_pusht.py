@@ -14,7 +14,6 @@ Data: the Diffusion Policy Push-T human demonstrations (pusht_cchi_v7_replay.zar
 
 # ---------------------------------------------------------------------------------------------------------- imports
 import copy
-import datetime
 import json
 import math
 import os
@@ -33,7 +32,6 @@ import gymnasium as gym
 import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
 import numpy as np
 import torch
-import torch.distributed as dist
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
@@ -130,10 +128,6 @@ class Args:
     """step limit of an evaluation episode (Diffusion Policy: 300)"""
     video_episodes: int = 3
     """with --capture-video, how many of the first evaluation episodes to record"""
-    eval_only: bool = False
-    """evaluate --checkpoint and exit (no dataset needed)"""
-    checkpoint: Optional[str] = None
-    """checkpoint to evaluate with --eval-only"""
     resume: Optional[str] = None
     """continue training from this checkpoint (pass the same flags as the original run)"""
     keep_checkpoints: bool = False
@@ -186,11 +180,6 @@ def state_to_obs(state: np.ndarray, obs_type: str) -> np.ndarray:
     return np.concatenate([keypoints, state[:, :2]], axis=-1).astype(np.float32)  # (N, 20)
 
 
-def dims_of(args) -> tuple:
-    """(obs_dim, action_dim) of the policy; the action is the agent's absolute target position in pixels."""
-    return (20 if args.obs_type == "keypoints" else 5), 2
-
-
 def make_env(max_episode_steps: int):
     def thunk():
         # obs_type="state" gives the exact simulator pose; `state_to_obs` turns it into the policy's observation.
@@ -224,14 +213,8 @@ DATASET_RELPATH = "pusht/pusht_cchi_v7_replay.zarr"
 
 
 def data_roots() -> list:
-    """Where datasets are looked for, in order: data/ and ../shared/data/, beside the current directory and beside
-    this file."""
-    roots = []
-    for base in (Path.cwd(), Path(__file__).resolve().parent):
-        for root in (base / "data", base.parent / "shared" / "data"):
-            if root not in roots:
-                roots.append(root)
-    return roots
+    """Where datasets are looked for: data/ in the current directory, then data/ beside this file."""
+    return list(dict.fromkeys([Path.cwd() / "data", Path(__file__).resolve().parent / "data"]))
 
 
 def locate_dataset(args: Args) -> str:
@@ -693,16 +676,13 @@ def log_evaluation(writer, result: dict, step: int):
         writer.add_scalar(f"eval/{key}", result[key], step)
 
 
-# ------------------------------------------------------------------------ infrastructure: errors, checkpoints, torchrun
+# --------------------------------------------------------------------------------- infrastructure: errors, checkpoints
 class UserError(Exception):
     """A problem with the user's input: reported as one line, without a traceback."""
 
 
 def fail(message: str):
-    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank fails alike; rank 0 says why
-        print(f"error: {message}", file=sys.stderr)
-    else:  # torchrun stops every rank once one exits: the others wait, so rank 0 gets to print before it is stopped
-        time.sleep(10)
+    print(f"error: {message}", file=sys.stderr)
     raise SystemExit(2)
 
 
@@ -737,20 +717,13 @@ def check_args(args: Args):
             raise UserError(message)
 
 
-def check_run_args(args, world_size: int):
-    """The flags of checkpoints and torchrun, the same in every script."""
-    if args.eval_only and args.checkpoint is None:
-        raise UserError("--eval-only needs --checkpoint PATH")
-    if args.eval_only and args.resume is not None:
-        raise UserError("--eval-only and --resume exclude each other; pass --checkpoint PATH with --eval-only")
-    for flag, path in (("--checkpoint", args.checkpoint), ("--resume", args.resume)):
-        if path is not None and not os.path.isfile(path):
-            raise UserError(f"{flag} {path} does not exist")
-    if args.batch_size % world_size != 0:
-        raise UserError(f"--batch-size {args.batch_size} does not split into {world_size} equal slices, one per "
-                        f"torchrun process; use a multiple of {world_size}")
-    if args.eval_only and world_size > 1:
-        raise UserError("--eval-only runs in one process: start it with python, not torchrun")
+def check_run_args(args):
+    """One run is one process on one device, and --resume names a file: the same in every script."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise UserError("a run is one process on one device: start it with python, not torchrun; to use several GPUs, "
+                        "spread runs over them with benchmarks/paper_grid.py --local --gpus 0,1,... or --slurm")
+    if args.resume is not None and not os.path.isfile(args.resume):
+        raise UserError(f"--resume {args.resume} does not exist")
 
 
 def write_json(path: str, payload):
@@ -796,55 +769,16 @@ def check_resumable(args: Args, ckpt: dict, path: str):
         raise UserError(f"{path} was saved on {saved_on}; resume it on {saved_on} too")
 
 
-# `torchrun --nproc-per-node N <script>.py ...` trains with DistributedDataParallel: every rank draws the same global
-# batch (window indices, noise, diffusion steps) from the same seeded generator and trains on its own slice, so the
-# averaged gradient is the full batch's and N ranks train as one process would, up to float rounding. Rank 0 alone
-# evaluates and writes logs, eval.json, videos and checkpoints while the others wait.
-def init_distributed(args, world_size: int) -> tuple:
-    """(rank, device). Under torchrun this joins the process group, NCCL on GPUs (one per rank) and gloo on CPUs."""
-    cuda = torch.cuda.is_available() and args.cuda
-    if world_size == 1:
-        return 0, torch.device("cuda" if cuda else "cpu")
-    device = torch.device("cuda", int(os.environ["LOCAL_RANK"])) if cuda else torch.device("cpu")
-    if cuda:
-        torch.cuda.set_device(device)
-    # the other ranks wait while rank 0 evaluates: allow that far longer than the default timeout
-    dist.init_process_group("nccl" if cuda else "gloo", timeout=datetime.timedelta(hours=2))
-    return dist.get_rank(), device
-
-
-def global_mean(value: torch.Tensor, world_size: int) -> torch.Tensor:
-    """The mean of a scalar over the ranks (the value itself in a plain run)."""
-    if world_size == 1:
-        return value.detach()
-    total = value.detach().clone()
-    dist.all_reduce(total)
-    return total / world_size
-
-
-class NoWriter:
-    """SummaryWriter's stand-in on the ranks other than 0, which write no logs."""
-
-    def __getattr__(self, name):
-        return lambda *args, **kwargs: None
-
-
 # ------------------------------------------------------------------------------------------------------------- main
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))  # the processes torchrun started (1 for a plain python run)
     try:
         check_args(args)
-        check_run_args(args, world_size)
-        ckpt = None  # the checkpoint to evaluate or to resume from
-        if args.eval_only or args.resume is not None:
-            ckpt = load_checkpoint(args.checkpoint if args.eval_only else args.resume)
-        if args.eval_only:  # the network comes from the checkpoint, the evaluation settings from the flags
-            for key in ARCH_KEYS:
-                setattr(args, key, ckpt["args"][key])
-        elif ckpt is not None:
+        check_run_args(args)
+        ckpt = None if args.resume is None else load_checkpoint(args.resume)  # the checkpoint to resume from
+        if ckpt is not None:
             check_resumable(args, ckpt, args.resume)
-        data = None if args.eval_only else load_dataset(args)
+        data = load_dataset(args)
     except UserError as exc:
         fail(str(exc))
 
@@ -854,75 +788,52 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.num_threads > 0:
         torch.set_num_threads(args.num_threads)
-    rank, device = init_distributed(args, world_size)
-    main = rank == 0  # only rank 0 prints, evaluates and writes
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     # Data: the whole low-dim dataset lives on the device, normalized; batches are gathered by window index.
-    if args.eval_only:
-        normalizer = {k: Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
-        dataset = ckpt.get("dataset")  # what the checkpoint was trained on
-    else:
-        episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
-        windows = training_windows(data["episode_ends"], episodes, args)  # (W, H) frame indices
-        obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
-        action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
-        used_frames = torch.as_tensor(np.unique(windows), device=device)
-        normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
-                      "action": Normalizer.fit(action_all[used_frames]).to(device)}
-        obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
-        windows = torch.as_tensor(windows, device=device)
-        for key, saved in (ckpt["normalizer"].items() if ckpt is not None else ()):  # before anything is written
-            if not (torch.equal(saved["low"], normalizer[key].low.cpu())
-                    and torch.equal(saved["high"], normalizer[key].high.cpu())):
-                fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with "
-                     f"the dataset and --max-train-episodes of the original run")
-        dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows)}
-        if main:
-            print(f"dataset: {dataset['path']}: {len(episodes)} episodes, {len(used_frames)} frames, "
-                  f"{len(windows)} windows")
+    episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
+    windows = training_windows(data["episode_ends"], episodes, args)  # (W, H) frame indices
+    obs_all = torch.as_tensor(data["obs"], device=device)  # (T, Do)
+    action_all = torch.as_tensor(data["action"], device=device)  # (T, Da)
+    used_frames = torch.as_tensor(np.unique(windows), device=device)
+    normalizer = {"obs": Normalizer.fit(obs_all[used_frames]).to(device),
+                  "action": Normalizer.fit(action_all[used_frames]).to(device)}
+    obs_all, action_all = normalizer["obs"].normalize(obs_all), normalizer["action"].normalize(action_all)
+    windows = torch.as_tensor(windows, device=device)
+    for key, saved in (ckpt["normalizer"].items() if ckpt is not None else ()):  # before anything is written
+        if not (torch.equal(saved["low"], normalizer[key].low.cpu())
+                and torch.equal(saved["high"], normalizer[key].high.cpu())):
+            fail(f"{args.resume} was trained on different data (its {key} statistics differ); resume it with the "
+                 f"dataset and --max-train-episodes of the original run")
+    dataset = {**data["source"], "episodes": len(episodes), "frames": len(used_frames), "windows": len(windows)}
+    print(f"dataset: {dataset['path']}: {len(episodes)} episodes, {len(used_frames)} frames, {len(windows)} windows")
 
-    if args.resume is not None:
-        run_name = ckpt["args"]["run_name"]  # a resumed run continues in its own folder
-    else:
-        run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}" + ("__eval" * args.eval_only)
+    # a resumed run continues in its own folder
+    run_name = ckpt["args"]["run_name"] if ckpt is not None else \
+        f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
-    if main:
-        if args.resume is None and os.path.exists(run_dir):
-            fail(f"{run_dir} already exists; wait a second and start again")
-        os.makedirs(run_dir, exist_ok=True)
+    if ckpt is None and os.path.exists(run_dir):
+        fail(f"{run_dir} already exists; wait a second and start again")
+    os.makedirs(run_dir, exist_ok=True)
     eval_path = os.path.join(run_dir, "eval.json")
     video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
 
-    obs_dim, action_dim = dims_of(args)
+    obs_dim, action_dim = data["obs"].shape[1], data["action"].shape[1]
     model = build_model(args, obs_dim, action_dim).to(device)
     ema = copy.deepcopy(model).requires_grad_(False)  # the evaluated weights
     n_params = sum(p.numel() for p in model.parameters())
     diffusion = DDPM(args.diffusion_steps, device)
-    if main:
-        print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, "
-              f"action {action_dim}, horizon {args.horizon})" + (f", {world_size} ranks" if world_size > 1 else ""))
-    if args.track and main:
+    print(f"{type(model).__name__}: {n_params / 1e6:.3f}M parameters (obs {args.obs_steps}x{obs_dim}, action "
+          f"{action_dim}, horizon {args.horizon}) on {device}")
+    if args.track:
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=vars(args), name=run_name, save_code=True)
-    writer = SummaryWriter(run_dir) if main else NoWriter()
+    writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters",
                     "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{k}|{v}|" for k, v in vars(args).items()])))
     writer.add_scalar("charts/num_parameters", n_params, 0)
-
-    if args.eval_only:
-        ema.load_state_dict(ckpt["ema"])
-        eval_start = time.time()
-        result = evaluate(ema, normalizer, diffusion, args, device, video_dir)
-        result.update(step=ckpt["step"], checkpoint=args.checkpoint, eval_seconds=round(time.time() - eval_start, 1))
-        write_json(eval_path, {"dataset": dataset, "evaluations": [result], "summary": summarize([result])})
-        log_evaluation(writer, result, ckpt["step"])
-        writer.close()
-        print(f"eval-only step={ckpt['step']} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
-              f"({args.eval_episodes} episodes from seed {args.eval_seed}, {result['eval_seconds']:.1f} s, "
-              f"{result['inference_ms_batch1']:.1f} ms per chunk at batch 1) -> {eval_path}")
-        raise SystemExit(0)
 
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, betas=(0.95, 0.999),
                                   weight_decay=args.weight_decay)
@@ -949,58 +860,20 @@ if __name__ == "__main__":
         if os.path.exists(eval_path):
             with open(eval_path) as f:
                 history = [e for e in json.load(f)["evaluations"] if e["step"] <= step]
-        if main:
-            print(f"resumed {args.resume} at step {step}")
-    kept = (f"the last good checkpoint, step {step}, is kept in {run_dir}/checkpoint.pt" if ckpt is not None else
+        print(f"resumed {args.resume} at step {step}")
+    kept = (f"its checkpoint of step {step} is kept in {run_dir}/checkpoint.pt" if ckpt is not None else
             "no checkpoint was saved" + ("" if args.save_model else "; --save-model keeps one"))
 
     model.train()
-    train_model = model  # what the loss runs: the network, wrapped for DDP and compiled when asked
-    if world_size > 1:
-        from torch.nn.parallel import DistributedDataParallel
-
-        train_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    if args.compile:
-        train_model = torch.compile(train_model, backend=args.compile_backend)
-    part = slice(rank * args.batch_size // world_size, (rank + 1) * args.batch_size // world_size)  # this rank's
+    train_model = torch.compile(model, backend=args.compile_backend) if args.compile else model  # what the loss runs
+    # A checkpoint is written just before its evaluation (which changes no training state), so a run stopped during
+    # an evaluation resumes at that step and evaluates it first.
+    evaluate_now = ckpt is not None and all(e["step"] != step for e in history)
     segment_start, segment_step = time.time(), step  # steps/s is measured between evaluations
-    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True, disable=not main)
-    while step < args.total_steps:
-        # 1. A batch of windows, with its noise and diffusion steps, drawn for the whole batch on every rank.
-        frames = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
-        obs, actions = window_tensors(frames, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
-        noise = torch.randn(actions.shape, generator=generator, device=device)  # (B, H, Da)
-        k = torch.randint(0, args.diffusion_steps, (args.batch_size,), generator=generator, device=device)  # (B,)
-        # 2. The denoising loss of this rank's slice, and its gradient step.
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
-            loss = diffusion.loss(train_model, actions[part], obs[part], noise[part], k[part])
-        mean_loss = global_mean(loss, world_size)  # the whole batch's loss, the same on every rank
-        if not torch.isfinite(mean_loss):
-            bar.close()
-            fail(f"the loss became {mean_loss.item()} at step {step + 1}; lower --learning-rate or check the data "
-                 f"({kept})")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        lr_scheduler.step()
-        step += 1
-        bar.update(1)
-        # 3. The EMA of the weights, which is what gets evaluated.
-        decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy
-        with torch.no_grad():
-            for p_ema, p in zip(ema.parameters(), model.parameters()):
-                p_ema.lerp_(p, 1 - decay)
-            for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. BatchNorm statistics: copied, not averaged
-                b_ema.copy_(b)
-        if step % args.log_every == 0 or step == args.total_steps:
-            sps = (step - segment_step) / (time.time() - segment_start)
-            writer.add_scalar("losses/loss", mean_loss.item(), step)
-            writer.add_scalar("charts/learning_rate", lr_scheduler.get_last_lr()[0], step)
-            writer.add_scalar("charts/SPS", sps, step)
-            bar.set_postfix(loss=f"{mean_loss.item():.4f}", sps=f"{sps:.1f}")
-        # 4. Evaluation and checkpoint, on rank 0 while the others wait.
-        if (step % args.eval_every == 0 or step == args.total_steps) and main:
-            train_seconds += time.time() - segment_start
+    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True)
+    while step < args.total_steps or evaluate_now:
+        # 4. The evaluation of the EMA weights, when step 3 below has asked for one.
+        if evaluate_now:
             eval_start = time.time()
             try:
                 result = evaluate(ema, normalizer, diffusion, args, device,
@@ -1018,28 +891,55 @@ if __name__ == "__main__":
                               result["inference_ms_batch"], step)
             tqdm.write(f"step={step} score={result['score']:.3f} success_rate={result['success_rate']:.3f} "
                        f"inference={result['inference_ms_batch1']:.1f} ms/chunk")
-            if args.save_model:
-                path = os.path.join(run_dir, "checkpoint.pt")
-                save_checkpoint(path, {
-                    "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
-                    "lr_scheduler": lr_scheduler.state_dict(), "step": step,
-                    "rng": {"generator": generator.get_state(), "generator_device": device.type,
-                            "torch": torch.get_rng_state(), "numpy": np.random.get_state(),
-                            "python": random.getstate()},
-                    "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
-                    "script": os.path.basename(__file__), "args": {**asdict(args), "run_name": run_name},
-                    "num_parameters": n_params, "train_seconds": train_seconds, "dataset": dataset})
-                kept = f"the last good checkpoint, step {step}, is kept in {run_dir}/checkpoint.pt"
-                if args.keep_checkpoints:
-                    shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
-            segment_start, segment_step = time.time(), step
-        if (step % args.eval_every == 0 or step == args.total_steps) and world_size > 1:
-            dist.barrier()
+            evaluate_now, segment_start, segment_step = False, time.time(), step
+            continue
+        # 1. A batch of windows, with its noise and diffusion steps.
+        frames = windows[torch.randint(0, len(windows), (args.batch_size,), generator=generator, device=device)]
+        obs, actions = window_tensors(frames, obs_all, action_all, args)  # (B, To, Do), (B, H, Da)
+        noise = torch.randn(actions.shape, generator=generator, device=device)  # (B, H, Da)
+        k = torch.randint(0, args.diffusion_steps, (args.batch_size,), generator=generator, device=device)  # (B,)
+        # 2. The denoising loss, and its gradient step.
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
+            loss = diffusion.loss(train_model, actions, obs, noise, k)
+        if not torch.isfinite(loss):
+            bar.close()
+            fail(f"the loss became {loss.item()} at step {step + 1}; lower --learning-rate or check the data ({kept})")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        lr_scheduler.step()
+        step += 1
+        bar.update(1)
+        # 3. The EMA of the weights, which is what gets evaluated; at evaluation steps, the checkpoint.
+        decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy
+        with torch.no_grad():
+            for p_ema, p in zip(ema.parameters(), model.parameters()):
+                p_ema.lerp_(p, 1 - decay)
+            for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. BatchNorm statistics: copied, not averaged
+                b_ema.copy_(b)
+        if step % args.log_every == 0 or step == args.total_steps:
+            sps = (step - segment_step) / (time.time() - segment_start)
+            writer.add_scalar("losses/loss", loss.item(), step)
+            writer.add_scalar("charts/learning_rate", lr_scheduler.get_last_lr()[0], step)
+            writer.add_scalar("charts/SPS", sps, step)
+            bar.set_postfix(loss=f"{loss.item():.4f}", sps=f"{sps:.1f}")
+        evaluate_now = step % args.eval_every == 0 or step == args.total_steps
+        if evaluate_now:
+            train_seconds += time.time() - segment_start
+        if evaluate_now and args.save_model:
+            path = os.path.join(run_dir, "checkpoint.pt")
+            save_checkpoint(path, {
+                "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+                "lr_scheduler": lr_scheduler.state_dict(), "step": step,
+                "rng": {"generator": generator.get_state(), "generator_device": device.type,
+                        "torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+                "normalizer": {k: {"low": v.low.cpu(), "high": v.high.cpu()} for k, v in normalizer.items()},
+                "script": os.path.basename(__file__), "args": {**asdict(args), "run_name": run_name},
+                "num_parameters": n_params, "train_seconds": train_seconds, "dataset": dataset})
+            kept = f"its checkpoint of step {step} is kept in {path}; --resume it to go on from there"
+            if args.keep_checkpoints:
+                shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
     bar.close()
-    if world_size > 1:
-        dist.destroy_process_group()
-    if not main:
-        raise SystemExit(0)
     summary = summarize(history)  # eval.json already holds it: the last step is always evaluated
     writer.close()
     print(f"summary: LAST score={summary['last_score']:.3f} success_rate={summary['last_success_rate']:.3f} | "

@@ -8,8 +8,8 @@ Policy's test states), and collect the evaluations as a run of their own.
             Diffusion Policy's state of that env seed (training seed 0: env seed 2732). Its env sets a state on a
             fresh pymunk space, the block's angle before its position.
 
-Each checkpoint goes through the evaluate() of the script that wrote it (dit1dlnet_pusht.py, diffusion_policy_unet.py
-or diffusion_bc.py, imported from this repository), with the run's own evaluation settings unless a flag changes
+Each checkpoint goes through benchmarks/evaluate_checkpoint.py, so through the evaluate() of the script that wrote it
+(dit1dlnet_pusht.py, diffusion_policy_unet.py or diffusion_bc.py), with the run's own evaluation settings unless a flag changes
 them; only the initial states differ. Pass one checkpoint, or a run folder: its checkpoint_<step>.pt files (from
 --keep-checkpoints) and checkpoint.pt, one per step. The evaluations land in
 runs/<env_id>__<exp_name>-<protocol>__<seed>__<time>/eval.json, which results_table.py and plot_learning_curves.py
@@ -19,10 +19,7 @@ read like any run (the protocol in the exp_name keeps it out of the original run
     python benchmarks/pusht_protocols.py runs/<run>/checkpoint.pt --protocol single --eval-episodes 10
 """
 import dataclasses
-import importlib.util
-import json
 import os
-import random
 import re
 import sys
 import time
@@ -35,7 +32,11 @@ import numpy as np
 import torch
 import tyro
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # also when imported from elsewhere (the tests)
+import evaluate_checkpoint as checkpoints  # noqa: E402  (the checkpoint's network and its script's evaluate)
+
 REPO = Path(__file__).resolve().parents[1]
+load_script = checkpoints.load_script
 PUSHT_SCRIPTS = ("dit1dlnet_pusht.py", "diffusion_policy_unet.py", "diffusion_bc.py")
 
 
@@ -114,30 +115,27 @@ class CleanDiffuserReset(gym.Wrapper):
         return env.get_obs(), info
 
 
-def evaluate_protocol(script, protocol: str, model, normalizer, diffusion, args, device, video_dir=None,
-                      desc: str = "eval") -> dict:
-    """The script's own evaluate(), from the protocol's initial states (and, for `single`, with its setter)."""
+def evaluate_checkpoint(script, ckpt: dict, path: str, flags: Args, video_dir: Optional[str] = None) -> dict:
+    """evaluate_checkpoint.py's evaluation of the checkpoint, at the run's own evaluation settings unless a flag here
+    changes them, from the protocol's initial states (and, for `single`, with its setter)."""
+    changed = {k: getattr(flags, k) for k in ("seed", "eval_episodes", "eval_seed", "num_envs", "max_episode_steps")
+               if getattr(flags, k) is not None}
+    args = dataclasses.replace(checkpoints.eval_args(script, ckpt, []), **changed, cuda=flags.cuda,
+                               num_threads=flags.num_threads)
     make_env = script.make_env
-    if protocol == "single":
+    if flags.protocol == "single":
         script.make_env = lambda max_steps: (lambda: CleanDiffuserReset(make_env(max_steps)()))
     try:
-        result = script.evaluate(model, normalizer, diffusion, args, device, video_dir, desc,
-                                 states=protocol_states(script, protocol, args))
+        result = checkpoints.evaluate_checkpoint(script, ckpt, path, args, video_dir,
+                                                 desc=f"{flags.protocol} @ {ckpt['step']}",
+                                                 states=protocol_states(script, flags.protocol, args))
     finally:
         script.make_env = make_env
-    result["eval_states"] = protocol
+    result["eval_states"] = flags.protocol
     return result
 
 
 # ------------------------------------------------------------------------------------------------ checkpoints
-def load_script(name: str):
-    """Import one of the repository's scripts as a module (its main code sits behind `if __name__ == "__main__"`)."""
-    spec = importlib.util.spec_from_file_location(Path(name).stem, REPO / name)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def checkpoint_files(path: str) -> list:
     """The checkpoint itself, or a run folder's checkpoint_<step>.pt by step, then its checkpoint.pt."""
     if os.path.isfile(path):
@@ -145,39 +143,6 @@ def checkpoint_files(path: str) -> list:
     kept = [p for p in Path(path).glob("checkpoint_*.pt") if re.fullmatch(r"checkpoint_\d+\.pt", p.name)]
     files = sorted(kept, key=lambda p: int(p.stem.split("_")[1])) + sorted(Path(path).glob("checkpoint.pt"))
     return [str(p) for p in files]
-
-
-def eval_args(script, ckpt: dict, flags: Args):
-    """The script's Args as the run trained with them, with the evaluation flags given here."""
-    names = {f.name for f in dataclasses.fields(script.Args)}
-    args = script.Args(**{k: v for k, v in ckpt["args"].items() if k in names})
-    for key in ("seed", "eval_episodes", "eval_seed", "num_envs", "max_episode_steps"):
-        if getattr(flags, key) is not None:
-            setattr(args, key, getattr(flags, key))
-    args.cuda, args.num_threads = flags.cuda, flags.num_threads
-    return args
-
-
-def evaluate_checkpoint(script, ckpt: dict, path: str, flags: Args, video_dir: Optional[str] = None) -> dict:
-    """What the script's --eval-only computes for this checkpoint at the run's own evaluation settings (changed by
-    the flags given here), from the protocol's initial states."""
-    args = eval_args(script, ckpt, flags)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    if args.num_threads > 0:
-        torch.set_num_threads(args.num_threads)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    normalizer = {k: script.Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
-    ema = script.build_model(args, *script.dims_of(args)).to(device).requires_grad_(False)
-    ema.load_state_dict(ckpt["ema"])
-    diffusion = script.DDPM(args.diffusion_steps, device)
-    start = time.time()
-    result = evaluate_protocol(script, flags.protocol, ema, normalizer, diffusion, args, device, video_dir,
-                               desc=f"{flags.protocol} @ {ckpt['step']}")
-    result.update(step=ckpt["step"], checkpoint=os.path.abspath(path), eval_seconds=round(time.time() - start, 1))
-    return result
 
 
 def fail(message: str):

@@ -2,8 +2,8 @@
 evaluation flags, e.g. more episodes or another --eval-seed, and collect the results as a run of their own. For
 Push-T's other initial states (gym-pusht's, CleanDiffuser's) use benchmarks/pusht_protocols.py.
 
-Each checkpoint goes through the script that trained it with --eval-only (its own evaluation code, no dataset
-needed). The evaluations land in runs/<env_id>__<exp_name>-<tag>__<seed>__<time>/eval.json, which
+Each checkpoint goes through benchmarks/evaluate_checkpoint.py: the evaluate() of the script that trained it, no
+dataset needed. The evaluations land in runs/<env_id>__<exp_name>-<tag>__<seed>__<time>/eval.json, which
 benchmarks/results_table.py and plot_learning_curves.py read like any run.
 
     python benchmarks/reevaluate_run.py runs/<run> --tag ep100 --flags="--eval-episodes 100 --num-threads 1"
@@ -13,16 +13,15 @@ import json
 import os
 import re
 import shlex
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
-from typing import Optional
+from pathlib import Path
 
-import torch
 import tyro
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import evaluate_checkpoint as checkpoints  # noqa: E402  (the checkpoint's network and its script's evaluate)
 
 
 @dataclass
@@ -31,47 +30,38 @@ class Args:
     """the run folder holding checkpoint_<step>.pt files"""
     tag: str
     """added to the exp_name of the new run (e.g. ep100)"""
-    script: Optional[str] = None
-    """the script that trained the run (default: the one its checkpoints name)"""
     flags: str = ""
-    """flags for every --eval-only call, as one string: --flags="--eval-episodes 100 --num-threads 1\""""
+    """evaluation flags for every checkpoint, as evaluate_checkpoint.py takes them, in one string:
+    --flags="--eval-episodes 100 --num-threads 1\""""
 
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    checkpoints = sorted(glob.glob(os.path.join(args.run, "checkpoint_*.pt")),
-                         key=lambda p: int(re.search(r"checkpoint_(\d+)\.pt$", p).group(1)))
-    if not checkpoints:
+    checkpoints_found = sorted(glob.glob(os.path.join(args.run, "checkpoint_*.pt")),
+                               key=lambda p: int(re.search(r"checkpoint_(\d+)\.pt$", p).group(1)))
+    if not checkpoints_found:
         print(f"error: {args.run} holds no checkpoint_<step>.pt (the run needs --keep-checkpoints)", file=sys.stderr)
         raise SystemExit(2)
-    first = torch.load(checkpoints[0], map_location="cpu", weights_only=False)
-    script = args.script or first.get("script")
-    if script is None:
-        print("error: the checkpoints do not name their script; pass --script", file=sys.stderr)
-        raise SystemExit(2)
-    saved = first["args"]
-    name = f"{saved['env_id']}__{saved['exp_name']}-{args.tag}__{saved['seed']}__{int(time.time())}"
-    out_dir = os.path.join("runs", name)
-    os.makedirs(out_dir)
-    evaluations = []
-    for path in checkpoints:
-        work = os.path.join(out_dir, "eval_only")
-        os.makedirs(work, exist_ok=True)
-        cmd = [sys.executable, os.path.join(REPO, script), "--eval-only", "--checkpoint", os.path.abspath(path),
-               "--seed", str(saved["seed"]), *shlex.split(args.flags)]
-        proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
-        if proc.returncode != 0:
-            print(proc.stderr, file=sys.stderr)
-            raise SystemExit(proc.returncode)
-        [result_dir] = glob.glob(os.path.join(work, "runs", "*"))
-        with open(os.path.join(result_dir, "eval.json")) as f:
-            report = json.load(f)
-        result = report["evaluations"][0]
+    out_dir, evaluations = None, []
+    for path in checkpoints_found:
+        try:
+            script, ckpt = checkpoints.load(path)
+            eval_args = checkpoints.eval_args(script, ckpt, shlex.split(args.flags))
+            if out_dir is None:
+                saved = ckpt["args"]
+                out_dir = os.path.join("runs", f"{saved['env_id']}__{saved['exp_name']}-{args.tag}__{saved['seed']}__"
+                                               f"{int(time.time())}")
+                os.makedirs(out_dir)
+            video_dir = os.path.join(out_dir, "videos", str(ckpt["step"])) if eval_args.capture_video else None
+            result = checkpoints.evaluate_checkpoint(script, ckpt, path, eval_args, video_dir,
+                                                     desc=f"eval @ {ckpt['step']}")
+        except checkpoints.UserError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            raise SystemExit(2)
         evaluations.append(result)
-        os.rename(result_dir, os.path.join(out_dir, f"eval_{result['step']}"))
         print(f"step {result['step']}: score {result['score']:.3f} success {result['success_rate']:.3f}", flush=True)
-    with open(os.path.join(out_dir, "eval.json"), "w") as f:
-        json.dump({"dataset": report.get("dataset"), "evaluations": evaluations,
-                   "source_run": os.path.basename(os.path.normpath(args.run)), "eval_only_flags": args.flags}, f,
-                  indent=2)
+        with open(os.path.join(out_dir, "eval.json"), "w") as f:
+            json.dump({"dataset": ckpt.get("dataset"), "evaluations": evaluations,
+                       "source_run": os.path.basename(os.path.normpath(args.run)), "eval_flags": args.flags}, f,
+                      indent=2)
     print(f"-> {out_dir}/eval.json")

@@ -37,20 +37,16 @@ FAMILY_SPECIFIC = {
     "check_args": (FAMILIES, "each family's flags are checked"),
     "ENV_IDS": ({"kitchen"}, "robomimic's tasks vs Kitchen's datasets"),
     "make_env": (FAMILIES, "gym-pusht vs robosuite vs FrankaKitchen-v1"),
-    "env_worker": ({"kitchen"}, "a robosuite env vs a FrankaKitchen-v1 env in the worker process"),
     "env_to_policy_action": ({"kitchen"}, "robomimic's 6D rotations vs Kitchen's joint targets or velocities"),
     "policy_to_env_action": ({"kitchen"}, "robomimic's 6D rotations vs Kitchen's joint targets or velocities"),
-    "dims_of": ({"pusht"}, "Push-T's dims follow --obs-type; robomimic's and Kitchen's come from the file or the "
-                           "checkpoint"),
     "locate_dataset": (FAMILIES, "each family's dataset paths and error messages"),
     "download_dataset": (FAMILIES, "pusht.zip vs one robomimic HDF5 file"),
     "load_dataset": (FAMILIES, "zarr replay buffer vs robomimic HDF5 vs Minari HDF5"),
     "load_checkpoint": ({"pusht"}, "a robomimic or Kitchen checkpoint also carries the env_args its env is built "
                                    "from"),
-    "take_replies": ({"kitchen"}, "a robomimic episode ends at success; a Kitchen episode collects its tasks"),
     "log_evaluation": ({"kitchen"}, "Kitchen also logs p1..p7 and Diffusion Policy's tasks / 7"),
-    "evaluate": (FAMILIES, "the simulator: vectorized gym-pusht in-process vs robosuite or kitchen worker "
-                           "processes, and Kitchen's p1..p7"),
+    "evaluate": (FAMILIES, "the simulator: vectorized gym-pusht in-process vs robosuite or kitchen envs in "
+                           "gymnasium's AsyncVectorEnv, and Kitchen's p1..p7"),
     "__main__": ({"pusht"}, "robomimic and Kitchen build their evaluation env from the dataset's (or checkpoint's) "
                             "env_args"),
 }
@@ -130,10 +126,10 @@ def test_every_shared_definition_is_identical_unless_allowed(defs):
     assert shared - compared <= {"Args", "ARCH_KEYS", "check_args"}
     for must in ("DDPM", "Normalizer", "make_windows", "save_checkpoint", "load_checkpoint", "summarize",
                  "evaluate", "initial_states", "dp_initial_state", "block_keypoints", "check_run_args",
-                 "check_resumable", "DiT1dLnet", "DiTBlock", "ChiResidualBlock", "RobosuiteVectorEnv", "env_worker",
-                 "make_env", "load_robomimic_hdf5", "delta_to_absolute_actions", "__main__", "KitchenVectorEnv",
-                 "load_minari_hdf5", "task_metrics", "data_roots", "read_array", "init_distributed", "global_mean",
-                 "NoWriter", "log_evaluation", "dataset_identity"):
+                 "check_resumable", "DiT1dLnet", "DiTBlock", "ChiResidualBlock", "RobosuiteEnv", "EpisodeGuard",
+                 "vector_call", "take_errors", "record_frames", "describe", "REPLY_TIMEOUT_S", "make_env",
+                 "make_eval_env", "load_robomimic_hdf5", "__main__", "load_minari_hdf5", "task_metrics",
+                 "data_roots", "read_array", "log_evaluation", "dataset_identity", "rotation_6d_to_matrix"):
         assert must in compared, must
 
 
