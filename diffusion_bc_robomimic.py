@@ -74,7 +74,7 @@ class Args:
     env_id: str = "lift-ph"
     """the robomimic task and demonstrations, task-quality: lift, can, square, transport (ph or mh), tool_hang-ph"""
     dataset_path: Optional[str] = None
-    """path of a low_dim_v15.hdf5 (default: data/robomimic/<task>/<quality>/..., then ../shared/data/..., download)"""
+    """path of a low_dim_v15.hdf5 (default: data/robomimic/<task>/<quality>/..., then the official download)"""
     dataset_url: str = "https://huggingface.co/datasets/robomimic/robomimic_datasets/resolve/main/v1.5"
     """base URL of the official datasets (<url>/<task>/<quality>/low_dim_v15.hdf5), tried when none is found"""
     obs_keys: Optional[list[str]] = None
@@ -325,6 +325,7 @@ class EpisodeGuard(gym.Wrapper):
     """
 
     def reset(self, *, seed=None, options=None):
+        self.frame = None
         try:
             obs, info = self.env.reset(seed=seed, options=options)
             self.last, self.ended = (obs, 0.0, False, False, info), False
@@ -336,6 +337,7 @@ class EpisodeGuard(gym.Wrapper):
     def step(self, action):
         if self.ended:
             return self.last
+        self.frame = None
         try:
             self.last = self.env.step(action)
         except Exception as exc:
@@ -344,10 +346,13 @@ class EpisodeGuard(gym.Wrapper):
         return self.last
 
     def render(self):
-        try:
-            return self.env.render()
-        except Exception:  # a frame less in the video is no reason to lose the episode
-            return None
+        """The current step's frame, rendered once: an ended episode's frames cost nothing either."""
+        if self.frame is None:
+            try:
+                self.frame = self.env.render()
+            except Exception:  # no offscreen renderer: the episode goes on, record_frames without video
+                return None
+        return self.frame
 
 
 def describe(exc: Exception) -> str:
@@ -367,7 +372,10 @@ def vector_call(envs, method: str, *args, **kwargs):
         getattr(envs, f"{method}_async")(*args, **kwargs)
         return getattr(envs, f"{method}_wait")(timeout=REPLY_TIMEOUT_S)
     except (EOFError, OSError, mp.TimeoutError) as exc:
-        envs.close(terminate=True)
+        for process in envs.processes:  # not envs.close(): it would wait on the dead worker's pipe again
+            process.kill()
+            process.join()
+        envs.closed = True
         raise UserError(f"an evaluation env process stopped or hung in {method} ({describe(exc)}); if the machine ran "
                         f"out of memory, lower --num-envs")
 
@@ -404,7 +412,7 @@ def data_roots() -> list:
 
 
 def locate_dataset(args: Args) -> str:
-    """--dataset-path, then data/robomimic/..., then ../shared/data/robomimic/..., then the official download."""
+    """--dataset-path, then data/robomimic/... (in the current directory, then beside this file), then the download."""
     if args.dataset_path is not None:
         if not os.path.exists(args.dataset_path):
             raise UserError(f"--dataset-path {args.dataset_path} does not exist")
@@ -935,7 +943,8 @@ def load_checkpoint(path: str) -> dict:
         raise UserError(f"{path} is not a checkpoint of this script (missing {', '.join(missing)})")
     script = os.path.basename(__file__)
     if ckpt.get("script", script) != script or not all(key in ckpt["args"] for key in ARCH_KEYS):
-        raise UserError(f"{path} was written by {ckpt.get('script') or 'another script'}, not {script}; evaluate or "
+        author = ckpt["script"] if ckpt.get("script", script) != script else "another script (other architecture flags)"
+        raise UserError(f"{path} was written by {author}, not {script}; evaluate or "
                         f"resume it with the script that trained it")
     return ckpt
 

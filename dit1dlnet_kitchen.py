@@ -232,6 +232,7 @@ class EpisodeGuard(gym.Wrapper):
     """
 
     def reset(self, *, seed=None, options=None):
+        self.frame = None
         try:
             obs, info = self.env.reset(seed=seed, options=options)
             self.last, self.ended = (obs, 0.0, False, False, info), False
@@ -243,6 +244,7 @@ class EpisodeGuard(gym.Wrapper):
     def step(self, action):
         if self.ended:
             return self.last
+        self.frame = None
         try:
             self.last = self.env.step(action)
         except Exception as exc:
@@ -251,10 +253,13 @@ class EpisodeGuard(gym.Wrapper):
         return self.last
 
     def render(self):
-        try:
-            return self.env.render()
-        except Exception:  # a frame less in the video is no reason to lose the episode
-            return None
+        """The current step's frame, rendered once: an ended episode's frames cost nothing either."""
+        if self.frame is None:
+            try:
+                self.frame = self.env.render()
+            except Exception:  # no offscreen renderer: the episode goes on, record_frames without video
+                return None
+        return self.frame
 
 
 def describe(exc: Exception) -> str:
@@ -274,7 +279,10 @@ def vector_call(envs, method: str, *args, **kwargs):
         getattr(envs, f"{method}_async")(*args, **kwargs)
         return getattr(envs, f"{method}_wait")(timeout=REPLY_TIMEOUT_S)
     except (EOFError, OSError, mp.TimeoutError) as exc:
-        envs.close(terminate=True)
+        for process in envs.processes:  # not envs.close(): it would wait on the dead worker's pipe again
+            process.kill()
+            process.join()
+        envs.closed = True
         raise UserError(f"an evaluation env process stopped or hung in {method} ({describe(exc)}); if the machine ran "
                         f"out of memory, lower --num-envs")
 
@@ -312,7 +320,7 @@ def data_roots() -> list:
 
 def locate_dataset(args: Args) -> str:
     """--dataset-path, then the official D4RL/kitchen/<name>-v2 in Minari's datasets folder, then the generated set
-    in data/minari/, ../shared/data/minari/ and Minari's folder: an official set wins over a generated one. Returns
+    in data/minari/ (here, then beside this file) and Minari's folder: an official set wins. Returns
     the main_data.hdf5 found (main prints its path, and eval.json keeps it)."""
     name = args.env_id.split("-", 1)[1]
     if args.dataset_path is not None:
@@ -892,7 +900,8 @@ def load_checkpoint(path: str) -> dict:
         raise UserError(f"{path} is not a checkpoint of this script (missing {', '.join(missing)})")
     script = os.path.basename(__file__)
     if ckpt.get("script", script) != script or not all(key in ckpt["args"] for key in ARCH_KEYS):
-        raise UserError(f"{path} was written by {ckpt.get('script') or 'another script'}, not {script}; evaluate or "
+        author = ckpt["script"] if ckpt.get("script", script) != script else "another script (other architecture flags)"
+        raise UserError(f"{path} was written by {author}, not {script}; evaluate or "
                         f"resume it with the script that trained it")
     return ckpt
 

@@ -66,7 +66,7 @@ class Args:
     env_id: str = "pusht"
     """the benchmark; this file implements Push-T (gym_pusht/PushT-v0)"""
     dataset_path: Optional[str] = None
-    """path of pusht_cchi_v7_replay.zarr (default: data/pusht/..., then ../shared/data/pusht/..., then download)"""
+    """path of pusht_cchi_v7_replay.zarr (default: data/pusht/... here or beside this file, then the download)"""
     dataset_url: str = "https://diffusion-policy.cs.columbia.edu/data/training/pusht.zip"
     """where the official dataset is downloaded from when no local copy is found"""
     obs_type: Literal["keypoints", "state"] = "keypoints"
@@ -218,7 +218,7 @@ def data_roots() -> list:
 
 
 def locate_dataset(args: Args) -> str:
-    """--dataset-path, then data/pusht/..., then ../shared/data/pusht/..., then the official download."""
+    """--dataset-path, then data/pusht/... (in the current directory, then beside this file), then the download."""
     if args.dataset_path is not None:
         if not os.path.exists(args.dataset_path):
             raise UserError(f"--dataset-path {args.dataset_path} does not exist")
@@ -751,7 +751,8 @@ def load_checkpoint(path: str) -> dict:
         raise UserError(f"{path} is not a checkpoint of this script (missing {', '.join(missing)})")
     script = os.path.basename(__file__)
     if ckpt.get("script", script) != script or not all(key in ckpt["args"] for key in ARCH_KEYS):
-        raise UserError(f"{path} was written by {ckpt.get('script') or 'another script'}, not {script}; evaluate or "
+        author = ckpt["script"] if ckpt.get("script", script) != script else "another script (other architecture flags)"
+        raise UserError(f"{path} was written by {author}, not {script}; evaluate or "
                         f"resume it with the script that trained it")
     return ckpt
 

@@ -36,12 +36,12 @@ class UserError(Exception):
 
 
 def load_script(name: str):
-    """Import one of the repository's scripts as a module (its training loop sits behind `if __name__`)."""
-    spec = importlib.util.spec_from_file_location(name[:-len(".py")], REPO / name)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # where inspect finds the source of its Args for --help
-    spec.loader.exec_module(module)
-    return module
+    """Import one of the repository's scripts as a module (its training loop sits behind `if __name__`). The
+    repository goes on sys.path, which multiprocessing hands to the evaluation's env worker processes: they import
+    the script's env classes by name."""
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    return importlib.import_module(name[:-len(".py")])
 
 
 def load(path: str) -> tuple:

@@ -13,8 +13,8 @@ In order:
    exits 0, its eval.json reaches the last step and its checkpoint's generator lives on the device. Its steps/s is
    taken between the two evaluations (steps --steps/2 .. --steps), so start-up and the first steps do not count.
 4. dit1dlnet_pusht.py resumed from its half-way checkpoint (the weights must come out as the uninterrupted run's),
-   then --eval-only on the final checkpoint; then trained with --amp bf16, and with --compile (inductor).
-   With 2 or more GPUs, also 2 ranks under torchrun (NCCL).
+   then benchmarks/evaluate_checkpoint.py on the final checkpoint; then trained with --amp bf16, and with --compile
+   (inductor).
 5. Table 4: benchmarks/model_size_latency.py --cuda on lift-ph, the batch-1 chunk latency of the paper-size
    DiT1dLnet and UNet with 50 denoising passes (the paper: 0.203 s against 0.405 s on an RTX A6000).
 6. The projected GPU-hours of one paper-recipe run of each task and method, and of the whole grid:
@@ -363,7 +363,7 @@ if __name__ == "__main__":
               f"{result.get('steps_per_s')} steps/s)", flush=True)
         return result
 
-    # 3-4. Push-T first (no generated data needed), with resume, eval-only, bf16 and compile.
+    # 3-4. Push-T first (no generated data needed), with resume, evaluate_checkpoint.py, bf16 and compile.
     base = {}
     for method in paper_grid.METHODS:
         base["pusht", method] = check(paper_grid.SCRIPTS["pusht", method], "pusht", method,
@@ -387,15 +387,15 @@ if __name__ == "__main__":
                 result["ok"], result["problems"] = False, ["resumed weights differ"]
         report["checks"].append(result)
         print(f"  {'ok' if result['ok'] else 'FAILED'} {result.get('note', '')}", flush=True)
-        print("eval-only ...", flush=True)
-        result = run_command("dit1dlnet_pusht --eval-only", [
-            sys.executable, REPO / "dit1dlnet_pusht.py", "--eval-only", "--checkpoint", folder / "checkpoint.pt",
+        print("evaluate_checkpoint ...", flush=True)
+        result = run_command("evaluate_checkpoint.py dit1dlnet_pusht", [
+            sys.executable, REPO / "benchmarks" / "evaluate_checkpoint.py", folder / "checkpoint.pt",
             "--eval-episodes", episodes, "--num-envs", episodes, "--max-episode-steps", episode_steps,
             *(["--no-cuda", "--num-threads", "1"] if smoke else [])], out, args.timeout)
         evaluated = sorted((out / "runs").glob("pusht__dit1dlnet_pusht__*__eval"))
         problems = [] if result["rc"] == 0 else [f"exit {result['rc']}"]
         if not evaluated or json.loads((evaluated[-1] / "eval.json").read_text())["evaluations"][0]["step"] != steps:
-            problems.append(f"no eval-only eval.json of step {steps}")
+            problems.append(f"no evaluate_checkpoint eval.json of step {steps}")
         result.update(ok=not problems, problems=problems, run_dir=str(evaluated[-1]) if evaluated else None)
         if problems:
             result["log_tail"] = log_tail(Path(result["log"]))
@@ -425,16 +425,6 @@ if __name__ == "__main__":
     for family in ("robomimic", "kitchen"):
         for method in paper_grid.METHODS:
             base[family, method] = check(paper_grid.SCRIPTS[family, method], family, method)
-
-    # NCCL: 2 ranks under torchrun where there are 2 GPUs.
-    if not smoke and torch.cuda.device_count() >= 2:
-        print("torchrun (2 ranks, NCCL) ...", flush=True)
-        result = run_command("dit1dlnet_pusht under torchrun, 2 GPUs", [
-            sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-            REPO / "dit1dlnet_pusht.py", *flags("pusht", "dit1dlnet"), "--exp-name", "dit1dlnet_pusht_ddp"],
-            out, args.timeout)
-        result = read_run(result, run_folder(out, "pusht", "dit1dlnet_pusht_ddp"), steps, device)
-        report["checks"].append(result)
 
     # 5. Table 4, measured by benchmarks/model_size_latency.py.
     print("Table 4 latency ...", flush=True)

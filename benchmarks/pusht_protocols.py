@@ -9,8 +9,8 @@ Policy's test states), and collect the evaluations as a run of their own.
             fresh pymunk space, the block's angle before its position.
 
 Each checkpoint goes through benchmarks/evaluate_checkpoint.py, so through the evaluate() of the script that wrote it
-(dit1dlnet_pusht.py, diffusion_policy_unet.py or diffusion_bc.py), with the run's own evaluation settings unless a flag changes
-them; only the initial states differ. Pass one checkpoint, or a run folder: its checkpoint_<step>.pt files (from
+(dit1dlnet_pusht.py, diffusion_policy_unet.py or diffusion_bc.py), with the run's own evaluation settings unless a flag
+changes them; only the initial states differ. Pass one checkpoint, or a run folder: its checkpoint_<step>.pt files (from
 --keep-checkpoints) and checkpoint.pt, one per step. The evaluations land in
 runs/<env_id>__<exp_name>-<protocol>__<seed>__<time>/eval.json, which results_table.py and plot_learning_curves.py
 read like any run (the protocol in the exp_name keeps it out of the original run's group).
@@ -18,7 +18,6 @@ read like any run (the protocol in the exp_name keeps it out of the original run
     python benchmarks/pusht_protocols.py runs/pusht__dit1dlnet_pusht_cpu__0__1797130968 --protocol gym
     python benchmarks/pusht_protocols.py runs/<run>/checkpoint.pt --protocol single --eval-episodes 10
 """
-import dataclasses
 import os
 import re
 import sys
@@ -118,10 +117,10 @@ class CleanDiffuserReset(gym.Wrapper):
 def evaluate_checkpoint(script, ckpt: dict, path: str, flags: Args, video_dir: Optional[str] = None) -> dict:
     """evaluate_checkpoint.py's evaluation of the checkpoint, at the run's own evaluation settings unless a flag here
     changes them, from the protocol's initial states (and, for `single`, with its setter)."""
-    changed = {k: getattr(flags, k) for k in ("seed", "eval_episodes", "eval_seed", "num_envs", "max_episode_steps")
-               if getattr(flags, k) is not None}
-    args = dataclasses.replace(checkpoints.eval_args(script, ckpt, []), **changed, cuda=flags.cuda,
-                               num_threads=flags.num_threads)
+    argv = [f"--num-threads={flags.num_threads}", "--cuda" if flags.cuda else "--no-cuda"]
+    changed = ("seed", "eval_episodes", "eval_seed", "num_envs", "max_episode_steps")
+    argv += [f"--{k.replace('_', '-')}={getattr(flags, k)}" for k in changed if getattr(flags, k) is not None]
+    args = checkpoints.eval_args(script, ckpt, argv)  # checked as the script checks its flags
     make_env = script.make_env
     if flags.protocol == "single":
         script.make_env = lambda max_steps: (lambda: CleanDiffuserReset(make_env(max_steps)()))

@@ -9,7 +9,6 @@ benchmarks/results_table.py and plot_learning_curves.py read like any run.
     python benchmarks/reevaluate_run.py runs/<run> --tag ep100 --flags="--eval-episodes 100 --num-threads 1"
 """
 import glob
-import json
 import os
 import re
 import shlex
@@ -51,6 +50,8 @@ if __name__ == "__main__":
                 saved = ckpt["args"]
                 out_dir = os.path.join("runs", f"{saved['env_id']}__{saved['exp_name']}-{args.tag}__{saved['seed']}__"
                                                f"{int(time.time())}")
+                if os.path.exists(out_dir):
+                    raise checkpoints.UserError(f"{out_dir} already exists; wait a second and start again")
                 os.makedirs(out_dir)
             video_dir = os.path.join(out_dir, "videos", str(ckpt["step"])) if eval_args.capture_video else None
             result = checkpoints.evaluate_checkpoint(script, ckpt, path, eval_args, video_dir,
@@ -60,8 +61,7 @@ if __name__ == "__main__":
             raise SystemExit(2)
         evaluations.append(result)
         print(f"step {result['step']}: score {result['score']:.3f} success {result['success_rate']:.3f}", flush=True)
-        with open(os.path.join(out_dir, "eval.json"), "w") as f:
-            json.dump({"dataset": ckpt.get("dataset"), "evaluations": evaluations,
-                       "source_run": os.path.basename(os.path.normpath(args.run)), "eval_flags": args.flags}, f,
-                      indent=2)
+        script.write_json(os.path.join(out_dir, "eval.json"), {
+            "dataset": ckpt.get("dataset"), "evaluations": evaluations, "summary": script.summarize(evaluations),
+            "source_run": os.path.basename(os.path.normpath(args.run)), "eval_flags": args.flags})
     print(f"-> {out_dir}/eval.json")

@@ -27,7 +27,8 @@ Stored actions
     (input_type "delta", input_ref_frame "base", goal relative to the achieved pose) needs to reach that target:
     pos = R_base^T (p_target - p_eef) / 0.05 and rot = R_base^T axis-angle(R_target R_eef^T) / 0.5, clipped to
     [-1, 1] (0.05 m and 0.5 rad are the default output_max). p_eef, R_eef is the grip site pose at that step.
-    tests/test_robomimic.py converts them back (dit1dlnet_robomimic.delta_to_absolute_actions) to actions_abs.
+    scripts/convert_robomimic_to_absolute.py converts them back to actions_abs, as it converts robomimic's own
+    files; tests/test_robomimic_conversion.py compares the result with the recorded actions_abs.
   * env_args stores the kwargs passed to robosuite.make, so its controller is the ABSOLUTE one (matches
     actions_abs). To roll out a policy trained on `actions`, set input_type "delta" and input_ref_frame "base".
 

@@ -301,6 +301,52 @@ def test_pusht_protocols_reevaluates_every_checkpoint_of_a_run_as_a_run_of_its_o
     assert_clean_error(proc, "written by dit1dlnet_robomimic.py, not by a Push-T script")
 
 
+def test_reevaluate_run_evaluates_each_kept_checkpoint_as_evaluate_checkpoint_does(small_zarr, tmp_path):
+    """benchmarks/reevaluate_run.py over a run with --keep-checkpoints (checkpoint_2.pt, checkpoint_4.pt): one
+    evaluation per kept checkpoint, in step order, with other evaluation flags, each the one that
+    benchmarks/evaluate_checkpoint.py gives that checkpoint with the same flags; in a run folder of its own named
+    by the tag. A folder without kept checkpoints, and an architecture flag, are one error line."""
+    proc = run_inline("dit1dlnet_pusht", ["--dataset-path", small_zarr, "--seed", "3", "--save-model",
+                                          "--keep-checkpoints"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    run_dir = only_run_dir(tmp_path)
+    tools = REPO / "benchmarks"
+    flags = "--eval-seed 7 --eval-episodes 3 --num-envs 2"
+    work = tmp_path / "reevaluated"
+    work.mkdir()
+    proc = run_inline("reevaluate_run", [run_dir, "--tag", "seed7", f"--flags={flags}"], cwd=work, tiny=False,
+                      script_dir=tools)
+    assert proc.returncode == 0, proc.stderr
+    out = only_run_dir(work)
+    assert out.name.startswith("pusht__dit1dlnet_pusht-seed7__3__")
+    report = json.loads((out / "eval.json").read_text())
+    assert report["source_run"] == run_dir.name and report["eval_flags"] == flags
+    assert report["dataset"] == torch.load(run_dir / "checkpoint.pt", weights_only=False)["dataset"]
+    assert [e["step"] for e in report["evaluations"]] == [2, 4]
+    for evaluation in report["evaluations"]:
+        path = run_dir / f"checkpoint_{evaluation['step']}.pt"
+        assert evaluation["checkpoint"] == str(path) and evaluation["seeds"] == [7, 8, 9]
+        alone = tmp_path / f"alone_{evaluation['step']}"
+        alone.mkdir()
+        proc = run_inline("evaluate_checkpoint", [path, *flags.split()], cwd=alone, tiny=False, script_dir=tools)
+        assert proc.returncode == 0, proc.stderr
+        [expected] = json.loads((only_run_dir(alone) / "eval.json").read_text())["evaluations"]
+        assert expected["step"] == evaluation["step"] and expected["seeds"] == evaluation["seeds"]
+        assert expected["initial_states"] == evaluation["initial_states"]
+        assert_same_pusht_scores(evaluation["scores"], expected["scores"])
+        assert evaluation["successes"] == expected["successes"]
+    # the evaluations differ between the checkpoints: each was evaluated with its own weights
+    assert report["evaluations"][0]["scores"] != report["evaluations"][1]["scores"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    proc = run_inline("reevaluate_run", [empty, "--tag", "x"], cwd=empty, tiny=False, script_dir=tools)
+    assert_clean_error(proc, "holds no checkpoint_<step>.pt", "--keep-checkpoints")
+    proc = run_inline("reevaluate_run", [run_dir, "--tag", "x", "--flags=--d-model 64"], cwd=empty, tiny=False,
+                      script_dir=tools)
+    assert_clean_error(proc, "--d-model: fixed by the checkpoint")
+    assert not (empty / "runs").exists()
+
+
 # ------------------------------------------------------------------------------------------------- dataset hash
 def test_dataset_hash_names_the_bytes_not_the_place(tmp_path):
     """A file's hash is the SHA-256 of its bytes (hashlib); a folder's (a zarr store) follows every file's bytes and

@@ -1,11 +1,15 @@
 """Franka Kitchen: the scripted expert's dataset in the Minari layout (the generator, --validate, Minari itself reads
-it), the action conversions against MuJoCo's own servo targets, the evaluation workers driven by the expert's joint
-targets, p_i and tasks / 7 from known task lists, the loader's checks and lookup order, and tiny
-train/save/resume/eval-only runs of each kitchen script."""
+it), the action conversions against MuJoCo's own servo targets, the evaluation env on the real FrankaKitchen-v1 (its
+task reports, EpisodeGuard at a simulator error and after an episode's end, the vector env's evaluation replaying the
+expert's joint targets, a dead or hung worker), p_i and tasks / 7 from known task lists, the loader's checks and
+lookup order, and tiny train/save/resume runs of each kitchen script whose checkpoints
+benchmarks/evaluate_checkpoint.py evaluates again without the dataset."""
 import json
+import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import h5py  # required packages are imported, not importorskip-ed: a broken install fails loudly
@@ -14,8 +18,8 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, make_importable,
-                      only_run_dir, run_inline, run_script)
+from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, only_run_dir, run_inline,
+                      run_script)
 
 SCRIPT = "dit1dlnet_kitchen"
 KITCHEN_SCRIPTS = (SCRIPT, "diffusion_policy_unet_kitchen", "diffusion_bc_kitchen")
@@ -189,33 +193,222 @@ def test_positions_observation_is_the_simulators_joint_and_object_positions(kit)
         env.close()
 
 
-@pytest.fixture
-def importable_kit(kit, monkeypatch):
-    return make_importable(monkeypatch, SCRIPT, kit)
+# ------------------------------------------------------------------------------------------------ the evaluation env
+# env_args as a dataset gives them, here with the default noise and one task (make_env asks for all 7)
+ENV_ARGS = {"env_name": "FrankaKitchen-v1", "env_kwargs": {"tasks_to_complete": ["light switch"]}}
 
 
-def test_the_evaluation_env_replays_the_expert_from_its_joint_targets(importable_kit, dataset):
-    """A worker of the evaluation (all 7 tasks, as the dataset's env_spec sets the noise) reset with an episode's
-    seed shows the episode's observations; sending the recorded joint targets as a position policy would (converted
-    with each live observation) completes the light switch again."""
-    kit = importable_kit
-    env_args = kit.load_minari_hdf5(str(dataset / "data" / "main_data.hdf5"))["env_args"]
-    assert env_args["env_name"] == "FrankaKitchen-v1"
-    e = episodes(dataset)[1]
-    envs = kit.KitchenVectorEnv(1, env_args, 280)
+def put_at_goal(env, *tasks):
+    """Move the objects of `tasks` to their goal poses in the simulator, so the next step completes them."""
+    from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+
+    for task in tasks:
+        env.unwrapped.data.qpos[OBS_ELEMENT_INDICES[task]] = OBS_ELEMENT_GOALS[task]
+
+
+def test_the_real_env_reports_each_task_once_in_order_and_ends_at_all_seven(kit):
+    """make_eval_env is the dataset's FrankaKitchen-v1 with all 7 tasks and our step limit, observed as its 59-dim
+    `observation`. Its info["episode_task_completions"], which the evaluation counts, lists each completed task
+    once, in the order completed; the 7th ends the episode (terminated), and EpisodeGuard then repeats that last
+    step without stepping the simulator."""
+    env = kit.EpisodeGuard(kit.make_eval_env(ENV_ARGS, 10))
     try:
-        reply = envs.reset({0: e["seed"]}, set())[0]
-        assert reply["error"] is None and reply["tasks"] == []
-        np.testing.assert_allclose(reply["obs"], e["obs"][0], atol=1e-6)
-        obs = reply["obs"].astype(np.float64)
-        for t, target in enumerate(e["joint_target"][1:]):
-            reply = envs.step({0: kit.policy_to_env_action(target, obs, "position")}, set())[0]
-            assert reply["error"] is None
-            obs = reply["obs"].astype(np.float64)
-        assert reply["tasks"] == ["light switch"]
-        np.testing.assert_allclose(obs, e["obs"][-1], atol=1e-3)
+        assert env.observation_space.shape == (kit.OBS_DIM,) and env.spec.max_episode_steps == 10
+        obs, info = env.reset(seed=0)
+        assert obs.shape == (59,) and obs.dtype == np.float32 and info["episode_task_completions"] == []
+        assert env.unwrapped.tasks_to_complete == set(kit.ALL_TASKS)  # not the dataset's one task
+        completed = []
+        for tasks in (["microwave"], ["kettle"], []):  # the microwave stays open: it still counts once
+            put_at_goal(env, *tasks)
+            obs, _, terminated, truncated, info = env.step(np.zeros(9))
+            completed += tasks
+            assert info["episode_task_completions"] == completed and not (terminated or truncated)
+        put_at_goal(env, *kit.ALL_TASKS)
+        last = env.step(np.zeros(9))
+        tasks = last[4]["episode_task_completions"]
+        assert last[2] and tasks[:2] == ["microwave", "kettle"] and sorted(tasks) == sorted(kit.ALL_TASKS)
+        data = env.unwrapped.data
+        time_, qpos = data.time, data.qpos.copy()
+        assert env.step(np.ones(9)) is last and data.time == time_ and np.array_equal(data.qpos, qpos)
     finally:
-        envs.close()
+        env.close()
+
+
+def test_episode_guard_ends_an_episode_at_a_simulator_error_and_steps_it_no_more(kit, monkeypatch):
+    """On the real FrankaKitchen-v1: a MuJoCo error in a step ends the episode, terminated, with the last good
+    observation and the error in info["error"]; later steps return that step again and leave the simulator alone
+    (no mj_step, the same data.time and qpos); the next reset starts a good episode. An error in reset ends the
+    episode before it starts, and an episode ended by the step limit is not stepped either."""
+    import mujoco
+
+    real_step, real_forward = mujoco.mj_step, mujoco.mj_forward
+    calls, broken = [], set()
+
+    def mj_step(model, data, *args, **kwargs):
+        calls.append(data.time)
+        if "step" in broken:
+            raise mujoco.FatalError("mj_stackAlloc: insufficient memory")
+        return real_step(model, data, *args, **kwargs)
+
+    def mj_forward(model, data):
+        if "reset" in broken:
+            raise mujoco.FatalError("Nan, Inf or huge value in QACC")
+        return real_forward(model, data)
+
+    monkeypatch.setattr(mujoco, "mj_step", mj_step)  # what gymnasium's MujocoEnv calls
+    monkeypatch.setattr(mujoco, "mj_forward", mj_forward)
+    env = kit.EpisodeGuard(kit.make_eval_env(ENV_ARGS, 280))
+    data = env.unwrapped.data
+    try:
+        env.reset(seed=0)
+        good = env.step(np.zeros(9))
+        assert len(calls) == 1 and good[4]["episode_task_completions"] == []
+        broken.add("step")
+        obs, reward, terminated, truncated, info = failed = env.step(np.full(9, 0.5))
+        assert obs is good[0] and terminated and not truncated and reward == 0.0
+        assert info == {"error": "FatalError: mj_stackAlloc: insufficient memory"}
+        broken.clear()
+        time_, qpos, n_calls = data.time, data.qpos.copy(), len(calls)
+        for action in (np.ones(9), -np.ones(9)):
+            assert env.step(action) is failed
+        assert len(calls) == n_calls and data.time == time_ and np.array_equal(data.qpos, qpos)
+        obs, info = env.reset(seed=0)  # a new episode steps again
+        assert data.time == 0.0 and "error" not in info
+        assert not env.step(np.zeros(9))[2] and len(calls) == n_calls + 1 and data.time > 0
+        broken.add("reset")
+        obs, info = env.reset(seed=1)
+        assert np.array_equal(obs, np.zeros(59, np.float32)) and info == {"error": "FatalError: Nan, Inf or huge "
+                                                                          "value in QACC"}
+        broken.clear()
+        assert env.step(np.zeros(9))[2:] == (True, False, info) and len(calls) == n_calls + 1
+    finally:
+        env.close()
+    short = kit.EpisodeGuard(kit.make_eval_env(ENV_ARGS, 2))
+    try:
+        short.reset(seed=0)
+        assert not short.step(np.zeros(9))[3]
+        last = short.step(np.zeros(9))
+        assert last[3] and len(calls) == n_calls + 3  # truncated at the step limit of 2
+        assert short.step(np.zeros(9)) is last and len(calls) == n_calls + 3
+    finally:
+        short.close()
+
+
+class ReplaySampler:
+    """In place of the DDPM's sampler: each chunk holds, for every episode the evaluation plans, the dataset's joint
+    targets of the steps it will execute (held at the last one after the episode's end); it records what the
+    evaluation asked it."""
+
+    def __init__(self, targets: list, planned, obs_steps: int, action_steps: int, rollout_steps: int):
+        self.targets, self.planned, self.obs_steps, self.action_steps = targets, planned, obs_steps, action_steps
+        self.rollout_steps, self.inputs = rollout_steps, []
+
+    def sample(self, model, obs, horizon, action_dim, generator):
+        t = len(self.inputs) * self.action_steps  # env steps taken before this chunk
+        self.inputs.append(obs.numpy().copy())
+        chunk = torch.zeros(len(obs), horizon, action_dim, dtype=torch.float64)
+        if t < self.rollout_steps:  # not one of the batch-1 latency calls after the rollout
+            for row, i in enumerate(self.planned(t)):
+                for j in range(self.action_steps):
+                    target = self.targets[i][min(t + j + 1, len(self.targets[i]) - 1)]
+                    chunk[row, self.obs_steps - 1 + j] = torch.from_numpy(target)
+        return chunk
+
+
+def test_evaluate_replays_the_expert_on_the_real_env_and_an_error_keeps_the_tasks_it_had(kit, dataset, monkeypatch,
+                                                                                        capsys):
+    """evaluate as a run calls it (gymnasium's AsyncVectorEnv of EpisodeGuard(make_eval_env) workers, the dataset's
+    env_args), with the recorded episodes' seeds and a sampler that plans their joint targets: the seeded resets
+    give the recorded first observations, the replayed targets complete the light switch again, with the recorded
+    final observation. A simulator error injected in the shorter episode after its last recorded step ends it with
+    the task it had and its last good observation, logged by its seed; it is no longer planned, while the other
+    episode runs to the step limit. (The video path is covered by the run test: MuJoCo's software renderer takes
+    seconds a frame.)"""
+    import gymnasium as gym
+    import mujoco
+
+    env_args = kit.load_minari_hdf5(str(dataset / "data" / "main_data.hdf5"))["env_args"]
+    eps = episodes(dataset)
+    seeds, lengths = [e["seed"] for e in eps], [len(e["actions"]) for e in eps]
+    assert seeds[1] == seeds[0] + 1 and lengths[0] != lengths[1]  # evaluate's seeds are eval_seed + i
+    short, long = int(np.argmin(lengths)), int(np.argmax(lengths))
+    fail_seed, fail_after = seeds[short], lengths[short]
+    make_eval_env = kit.make_eval_env
+
+    class FailsAfter(gym.Wrapper):  # in the worker: a simulator error at step fail_after + 1 of episode fail_seed
+        def reset(self, *, seed=None, options=None):
+            self.episode, self.steps = seed, 0
+            return self.env.reset(seed=seed, options=options)
+
+        def step(self, action):
+            self.steps += 1
+            if self.episode == fail_seed and self.steps > fail_after:
+                raise mujoco.FatalError("injected: the simulation is unstable")
+            return self.env.step(action)
+
+    monkeypatch.setattr(kit, "make_eval_env", lambda *a: FailsAfter(make_eval_env(*a)))
+    args = kit.Args(eval_episodes=2, num_envs=2, eval_seed=seeds[0], max_episode_steps=lengths[long], horizon=16,
+                    obs_steps=2, action_steps=8, action_space="position", obs_type="full")
+    def planned(t: int) -> list:  # the episodes still running after t steps: the failed one ends at step t + 1
+        return [i for i in range(2) if i != short or t <= fail_after]
+
+    sampler = ReplaySampler([e["joint_target"] for e in eps], planned, 2, 8, lengths[long])
+    identity = {k: kit.Normalizer(-torch.ones(d), torch.ones(d)) for k, d in (("obs", 59), ("action", 9))}
+    result = kit.evaluate(torch.nn.Identity(), identity, sampler, env_args, args, torch.device("cpu"))
+    np.testing.assert_allclose(sampler.inputs[0], np.stack([np.stack([e["obs"][0]] * 2) for e in eps]), atol=1e-6)
+    rounds = range(0, lengths[long], 8)
+    assert [len(x) for x in sampler.inputs] == [len(planned(t)) for t in rounds] + [1] * 5
+    assert [len(planned(t)) for t in rounds][-1] == 1  # the failed episode left the plan before the end
+    assert result["seeds"] == seeds and result["tasks"] == [["light switch"], ["light switch"]]
+    assert result["errors"] == {str(fail_seed): "FatalError: injected: the simulation is unstable"}
+    assert capsys.readouterr().out.count("simulator error") == 1  # logged once, not at each later step
+    assert result["scores"] == [0.25, 0.25] and result["p1"] == 1.0 and result["p2"] == 0.0
+    np.testing.assert_allclose(result["final_obs"], [e["obs"][-1] for e in eps], atol=1e-3)
+
+
+@pytest.mark.parametrize("how", [
+    "killed between steps",
+    "killed in a step",
+    "hangs in a step"])
+def test_vector_call_ends_the_evaluation_with_one_line_when_a_worker_dies_or_hangs(kit, monkeypatch, how):
+    """A worker of the real env that dies (as when the out-of-memory killer picks it) or hangs in a step past
+    REPLY_TIMEOUT_S ends the evaluation with one UserError line (main prints it and exits), its workers stopped."""
+    import gymnasium as gym
+
+    class Misbehaves(gym.Wrapper):
+        def step(self, action):
+            if action[0] == 0.5:
+                os._exit(1)
+            if action[0] == 0.25:
+                time.sleep(60)
+            return self.env.step(action)
+
+    guard, make_eval_env = kit.EpisodeGuard, kit.make_eval_env  # the functions travel to the worker, not the module
+    monkeypatch.setattr(kit, "REPLY_TIMEOUT_S", 2)
+    envs = gym.vector.AsyncVectorEnv([lambda: guard(Misbehaves(make_eval_env(ENV_ARGS, 280)))], context="forkserver",
+                                     autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    try:
+        kit.vector_call(envs, "reset", seed=[0])
+        assert kit.vector_call(envs, "step", np.zeros((1, 9)))[0].shape == (1, 59)
+        action = np.zeros((1, 9))
+        if how == "killed between steps":
+            envs.processes[0].kill()
+            envs.processes[0].join()
+        action[0, 0] = 0.5 if how == "killed in a step" else 0.25 if how == "hangs in a step" else 0.0
+        with pytest.raises(kit.UserError) as error:
+            kit.vector_call(envs, "step", action)
+        message = str(error.value)
+        assert message.startswith("an evaluation env process stopped or hung in step (") and "\n" not in message
+        assert message.endswith("); if the machine ran out of memory, lower --num-envs")
+        assert envs.closed and not envs.processes[0].is_alive()
+    finally:
+        if not envs.closed:  # vector_call did not stop them: stop them here, and keep __del__ from trying again
+            for process in envs.processes:
+                process.kill()
+                process.join()
+            for pipe in envs.parent_pipes:
+                pipe.close()
+            envs.closed = True
 
 
 def test_p_i_and_the_score_from_known_task_lists(kit):
@@ -237,19 +430,6 @@ def test_tasks_over_7_from_known_task_lists(kit):
     assert metrics["tasks_over_7"] == pytest.approx((0 + 1 + 2 + 7 + 3) / 7 / 5)  # 13/35
     assert [metrics[f"p{i}"] for i in range(1, 8)] == [0.8, 0.6, 0.4, 0.2, 0.2, 0.2, 0.2]
     assert metrics["score"] == pytest.approx((0.8 + 0.6 + 0.4 + 0.2) / 4)  # 0.5: the two metrics differ
-
-
-def test_a_simulator_error_ends_its_episode_with_the_tasks_it_had(kit):
-    seeds = [100000, 100001]
-    obs, done, tasks, errors = np.zeros((2, 3), dtype=np.float32), np.zeros(2, dtype=bool), [[], ["kettle"]], {}
-    ok = {"obs": np.ones(3, dtype=np.float32), "tasks": ["microwave"], "frame": None, "error": None,
-          "render_error": None}
-    replies = {0: ok, 1: {**ok, "obs": None, "tasks": [], "error": "MujocoException: unstable"}}
-    assert kit.take_replies(replies, seeds, obs, done, tasks, {}, errors) == 1
-    assert done.tolist() == [False, True] and tasks == [["microwave"], ["kettle"]]
-    assert errors == {"100001": "MujocoException: unstable"}
-    all_seven = {**ok, "tasks": list(kit.ALL_TASKS)}
-    assert kit.take_replies({0: all_seven}, seeds, obs, done, tasks, {}, errors) == 1 and done.all()
 
 
 # -------------------------------------------------------------------------------------------------------- the loader
@@ -317,10 +497,22 @@ def test_not_a_dataset_and_no_dataset_anywhere(tmp_path):
     empty = tmp_path / "empty_minari"
     proc = run_inline(SCRIPT, ["--env-id", "kitchen-mixed"], cwd=home, tiny=False, script_dir=home,
                       env={"MINARI_DATASETS_PATH": empty})
-    assert_clean_error(proc, "no Franka Kitchen dataset found", "data/minari/dit1dlnet/kitchen-mixed-v0",
-                       f"{empty}/D4RL/kitchen/mixed-v2", "python scripts/generate_kitchen_demos.py --dataset mixed",
+    # it names every place it looked: the official set in Minari's folder, then the generated one in data/ (here,
+    # which is beside the script) and in Minari's folder
+    main_data = "data/main_data.hdf5"
+    tried = (f"(tried {empty}/D4RL/kitchen/mixed-v2/{main_data}, {home}/data/minari/dit1dlnet/kitchen-mixed-v0/"
+             f"{main_data}, {empty}/dit1dlnet/kitchen-mixed-v0/{main_data})")
+    assert_clean_error(proc, f"no Franka Kitchen dataset found {tried}",
+                       "python scripts/generate_kitchen_demos.py --dataset mixed",
                        "minari download D4RL/kitchen/mixed-v2", "--dataset-path")
     assert not (home / "runs").exists()
+
+
+def test_data_roots_are_data_here_and_beside_the_script(kit, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert kit.data_roots() == [tmp_path / "data", REPO / "data"]
+    monkeypatch.chdir(REPO)
+    assert kit.data_roots() == [REPO / "data"]
 
 
 def test_an_official_dataset_in_the_minari_folder_is_found(kit, dataset, tmp_path, monkeypatch):
@@ -357,13 +549,23 @@ def test_an_official_dataset_wins_over_a_generated_one(kit, tmp_path, monkeypatc
 
 
 # ------------------------------------------------------------------------------------------------------------ runs
+def evaluate_checkpoint(checkpoint: Path, args: list, cwd) -> subprocess.CompletedProcess:
+    """benchmarks/evaluate_checkpoint.py, as a user runs it from `cwd`."""
+    return subprocess.run([sys.executable, str(REPO / "benchmarks" / "evaluate_checkpoint.py"), str(checkpoint),
+                           *map(str, args)], cwd=cwd, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
 @each_script
-def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, dataset, tmp_path):
-    flags = ["--dataset-path", dataset, "--seed", "5", "--save-model"]
+def test_train_save_resume_matches_uninterrupted_run_and_the_checkpoint_evaluates_alone(kit, script, dataset,
+                                                                                        tmp_path):
+    data_copy = tmp_path / "dataset"  # removed before the checkpoint is evaluated
+    shutil.copytree(dataset, data_copy)
+    flags = ["--dataset-path", data_copy, "--seed", "5", "--save-model"]
     proc = run(flags + ["--keep-checkpoints"], cwd=tmp_path, script=script)
     assert proc.returncode == 0, proc.stderr
     assert f"{NETWORK_NAME[script]}: " in proc.stdout and "(obs 2x59, action 9, " in proc.stdout
-    hdf5 = dataset / "data" / "main_data.hdf5"
+    hdf5 = data_copy / "data" / "main_data.hdf5"
     assert f"dataset: {hdf5.resolve()}: 2 episodes, " in proc.stdout  # the path of the dataset used
     assert "summary: LAST score=" in proc.stdout
     run_dir = only_run_dir(tmp_path)
@@ -379,8 +581,9 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, 
     final = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert final["step"] == 4 and final["env_args"]["env_name"] == "FrankaKitchen-v1"
     assert final["args"]["action_space"] == ACTION_SPACE[script] and final["args"]["max_episode_steps"] == 10
+    assert torch.load(run_dir / "checkpoint_2.pt", weights_only=False)["step"] == 2
     # the normalizer statistics are those of the training frames' policy actions
-    data = kit.load_minari_hdf5(str(dataset / "data" / "main_data.hdf5"), ACTION_SPACE[script])
+    data = kit.load_minari_hdf5(str(hdf5), ACTION_SPACE[script])
     saved_args = final["args"]
     window = saved_args["horizon"] + (saved_args["obs_steps"] - 1 if script == "diffusion_bc_kitchen" else 0)
     windows = kit.make_windows(data["episode_ends"], np.arange(2), window, saved_args["obs_steps"] - 1,
@@ -407,32 +610,43 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(kit, script, 
     other = "velocity" if ACTION_SPACE[script] == "position" else "position"
     proc = run(flags + ["--resume", middle, "--action-space", other], cwd=tmp_path, script=script, inline=True)
     assert_clean_error(proc, f"--action-space {ACTION_SPACE[script]} (you passed {other})")
-    # eval-only needs no dataset: the env comes from the checkpoint's env_args; video when a renderer works
+    # benchmarks/evaluate_checkpoint.py needs no dataset: the env comes from the checkpoint's env_args, every other
+    # setting from its args (1 episode of 10 steps, the tiny network); one script also records its video (the same
+    # code in all three; MuJoCo's software renderer takes seconds a frame)
+    shutil.rmtree(data_copy)
     elsewhere = tmp_path / "no_data"
     elsewhere.mkdir()
-    proc = run(["--eval-only", "--checkpoint", run_dir / "checkpoint.pt", "--dataset-path", "/nonexistent",
-                "--eval-episodes", "1", "--num-envs", "1", "--max-episode-steps", "10", "--num-threads", "1",
-                "--capture-video", "--video-episodes", "1"], cwd=elsewhere, tiny=False, script=script)
+    video = ["--capture-video", "--video-episodes", "1"] if script == SCRIPT else []
+    proc = evaluate_checkpoint(run_dir / "checkpoint.pt", video, cwd=elsewhere)
     assert proc.returncode == 0, proc.stderr
     eval_dir = only_run_dir(elsewhere)
+    assert eval_dir.name.startswith(f"kitchen-complete__{script}__5__") and eval_dir.name.endswith("__eval")
+    assert "step=4 score=" in proc.stdout and f"-> runs/{eval_dir.name}/eval.json" in proc.stdout
     evaluated_report = json.loads((eval_dir / "eval.json").read_text())
     assert evaluated_report["dataset"] == report["dataset"]  # the checkpoint's training data, though none is in reach
     evaluated = evaluated_report["evaluations"][0]
     assert evaluated["step"] == 4 and evaluated["errors"] == {}
-    # eval-only reproduces the run's own last evaluation, down to the final observations, which tell the step-2
-    # and step-4 policies apart
+    assert evaluated["checkpoint"] == str((run_dir / "checkpoint.pt").resolve())
+    # it reproduces the run's own last evaluation, down to the final observations, which tell the step-2 and step-4
+    # policies apart
     final_obs = [e["final_obs"] for e in report["evaluations"]]
     assert evaluated["final_obs"] == final_obs[-1] and evaluated["tasks"] == report["evaluations"][-1]["tasks"]
     assert len(final_obs[-1]) == 1 and len(final_obs[-1][0]) == 59
     assert np.abs(np.array(final_obs[0]) - np.array(final_obs[1])).max() > 1e-6
-    videos = list((eval_dir / "videos").glob("*.mp4")) if (eval_dir / "videos").exists() else []
-    assert [v.name for v in videos] == ["episode_100000.mp4"] or "no offscreen renderer works" in proc.stderr
+    if video and "no offscreen renderer works" not in proc.stdout + proc.stderr:
+        import imageio.v2 as imageio
+
+        assert [v.name for v in (eval_dir / "videos").iterdir()] == ["episode_100000.mp4"]
+        reader = imageio.get_reader(eval_dir / "videos" / "episode_100000.mp4")
+        assert reader.count_frames() == 11  # the reset and each of the 10 steps
+        assert reader.get_data(0).shape == (256, 256, 3)
 
 
 def test_positions_only_run_learns_and_evaluates_from_30_dims(kit, dataset, tmp_path):
     """A run with --obs-type positions builds its network and normalizer on the 30 position dims of the data (the
-    same columns taken here by index) and evaluates from them; eval-only takes the observation type from the
-    checkpoint and reproduces the run's last evaluation."""
+    same columns taken here by index) and evaluates from them; benchmarks/evaluate_checkpoint.py takes the
+    observation type and the network's flags from the checkpoint and reproduces the run's last evaluation, and
+    refuses to change them."""
     proc = run(["--dataset-path", dataset, "--seed", "5", "--save-model", "--obs-type", "positions",
                 "--total-steps", "2"], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -450,8 +664,11 @@ def test_positions_only_run_learns_and_evaluates_from_30_dims(kit, dataset, tmp_
     assert len(report["evaluations"][-1]["final_obs"][0]) == 59  # the env's own observation is kept
     elsewhere = tmp_path / "eval"
     elsewhere.mkdir()
-    proc = run(["--eval-only", "--checkpoint", run_dir / "checkpoint.pt"], cwd=elsewhere)
+    proc = evaluate_checkpoint(run_dir / "checkpoint.pt", [], cwd=elsewhere)
     assert proc.returncode == 0, proc.stderr
     evaluated = json.loads((only_run_dir(elsewhere) / "eval.json").read_text())["evaluations"][0]
     assert evaluated["final_obs"] == report["evaluations"][-1]["final_obs"]
     assert evaluated["tasks"] == report["evaluations"][-1]["tasks"]
+    proc = evaluate_checkpoint(run_dir / "checkpoint.pt", ["--obs-type", "full", "--d-model", "64"], cwd=elsewhere)
+    assert_clean_error(proc, "--obs-type, --d-model: fixed by the checkpoint (architecture flags); drop them")
+    assert len(list((elsewhere / "runs").iterdir())) == 1  # no run folder for the refused evaluation

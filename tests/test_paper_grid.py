@@ -165,7 +165,8 @@ def test_a_local_grid_of_two_tiny_runs_completes_then_skips_then_resumes(pusht_z
     assert [e["step"] for e in json.loads((seed1 / "eval.json").read_text())["evaluations"]] == [2, 4]
     assert_same_weights(final, torch.load(seed1 / "checkpoint.pt", weights_only=False))
     assert len(list((tmp_path / "runs").iterdir())) == 2
-    # Table 1 from the grid's runs folder: each seed once (a stale restart and an eval-only run left out)
+    # Table 1 from the grid's runs folder: each seed once (a stale restart and an evaluate_checkpoint.py run, whose
+    # folder ends in __eval, left out)
     stale = tmp_path / "runs" / "pusht__dit1dlnet_pusht__0__1"
     stale.mkdir()
     (stale / "eval.json").write_text(json.dumps({"evaluations": [{"step": 2, "score": 0.0, "success_rate": 0.0}]}))
@@ -221,7 +222,7 @@ def test_gpu_check_cpu_smoke(tmp_path):
     assert proc.returncode == 0 and not failed, (failed, proc.stdout[-3000:], proc.stderr[-3000:])
     names = {c["name"] for c in report["checks"]}
     assert {script for scripts in SCRIPTS.values() for script in scripts} <= names
-    assert {"dit1dlnet_pusht --resume", "dit1dlnet_pusht --eval-only", "dit1dlnet_pusht --amp bf16",
+    assert {"dit1dlnet_pusht --resume", "evaluate_checkpoint.py dit1dlnet_pusht", "dit1dlnet_pusht --amp bf16",
             "dit1dlnet_pusht --compile", "model_size_latency (Table 4)"} <= names
     runs = [c for c in report["checks"] if c.get("run_dir")]
     assert all(c.get("device", "cpu") == "cpu" for c in runs)

@@ -45,6 +45,28 @@ def test_select_episodes(pusht):
     np.testing.assert_array_equal(subset, pusht.select_episodes(ends, 90, 0))  # seeded
 
 
+def test_datasets_are_looked_for_in_data_of_the_cwd_and_beside_the_script_only(pusht, tmp_path, monkeypatch):
+    """Without --dataset-path: data/pusht/... in the cwd, then beside the script, then the download. A dataset in
+    ../shared/data (a layout the scripts once searched) is not found."""
+    project = tmp_path / "project"
+    project.mkdir()
+    (tmp_path / "shared" / "data" / pusht.DATASET_RELPATH).mkdir(parents=True)
+    monkeypatch.chdir(project)
+    assert pusht.data_roots() == [project / "data", REPO / "data"]
+
+    def offline(url, target):
+        raise OSError("offline")
+
+    monkeypatch.setattr(pusht, "download_dataset", offline)
+    args = pusht.Args()
+    if not (REPO / "data" / pusht.DATASET_RELPATH).exists():  # a checkout with the data beside the scripts finds it
+        with pytest.raises(pusht.UserError, match="no Push-T dataset found") as error:
+            pusht.locate_dataset(args)
+        assert "shared" not in str(error.value) and str(project / "data" / pusht.DATASET_RELPATH) in str(error.value)
+    (project / "data" / pusht.DATASET_RELPATH).mkdir(parents=True)
+    assert pusht.locate_dataset(args) == str(project / "data" / pusht.DATASET_RELPATH)
+
+
 def test_dataset_identity_is_the_path_and_the_size(pusht, tmp_path):
     """A run records which data it learned from cheaply: the absolute path and the size in bytes, of every file for
     a folder such as a zarr store, hidden metadata files included (benchmarks/dataset_hash.py hashes the bytes)."""

@@ -1,6 +1,7 @@
 """Behaviour pinned against independent references: hard-coded values, hand-built episodes, a fake env that records
 what it is given, and hand-written re-derivations of the paper's equations. The twin test (test_twins.py) makes
 these checks hold for every copy of the same code in the other scripts."""
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -189,11 +190,14 @@ def test_single_state_is_cleandiffusers(pusht, protocols):
 
 
 @pytest.mark.parametrize("eval_states", ["dp", "gym", "single"])
-def test_evaluation_starts_from_the_drawn_state_with_each_protocols_setter(pusht, protocols, eval_states):
+def test_evaluation_starts_from_the_drawn_state_with_each_protocols_setter(pusht, protocols, eval_states,
+                                                                           monkeypatch):
     """The first observation the policy sees. DP's test envs (legacy) set the block's position, then its angle,
     which turns the block about its centre of gravity: the position moves off the drawn one, exactly as in
     gym-pusht's reset_to_state (the scripts' dp states, and pusht_protocols.py's gym states). CleanDiffuser's env
-    sets the angle first, so the block sits at the drawn position (pusht_protocols.py's single state)."""
+    sets the angle first, so the block sits at the drawn position (pusht_protocols.py's single state). The tool
+    evaluates a checkpoint (through evaluate_checkpoint.py): here one holding only the run's args and step, whose
+    policy is the recording sampler."""
     args = pusht.Args(obs_type="state", eval_episodes=2, num_envs=2, max_episode_steps=1, seed=0)
     sampler = RecordingSampler()
     model, normalizer, device = torch.nn.Linear(1, 1), identity_normalizer(pusht), torch.device("cpu")
@@ -202,7 +206,10 @@ def test_evaluation_starts_from_the_drawn_state_with_each_protocols_setter(pusht
         result = pusht.evaluate(model, normalizer, sampler, args, device)
         drawn = pusht.initial_states(args)
     else:
-        result = protocols.evaluate_protocol(pusht, eval_states, model, normalizer, sampler, args, device)
+        monkeypatch.setattr(protocols.checkpoints, "build_policy", lambda *_: (model, normalizer, sampler))
+        ckpt = {"args": dataclasses.asdict(args), "step": 0}
+        result = protocols.evaluate_checkpoint(pusht, ckpt, "checkpoint.pt",
+                                               protocols.Args("checkpoint.pt", eval_states, cuda=False))
         drawn = protocols.protocol_states(pusht, eval_states, args)
     assert pusht.make_env is make_env  # the tool's setter does not outlive its evaluation
     assert result["eval_states"] == eval_states

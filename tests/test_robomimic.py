@@ -1,20 +1,21 @@
-"""dit1dlnet_robomimic.py: rotation and action conversions, the dataset loader and its checks, observations and a
-replay in robosuite against two generated Lift demos, and subprocess runs with tiny flags (train, save, resume,
-eval-only, bad input)."""
+"""dit1dlnet_robomimic.py: rotation and action conversions, the dataset loader and its checks, the robosuite env
+as a gymnasium env (observations, a replay and seeded resets against two generated Lift demos), its EpisodeGuard and
+vector env processes that die or hang, and subprocess runs with tiny flags (train, save, resume, evaluating the
+checkpoint with benchmarks/evaluate_checkpoint.py, bad input)."""
 import json
 import os
 import shutil
 import subprocess
 from pathlib import Path
 
+import gymnasium as gym
 import h5py  # required packages are imported, not importorskip-ed: a broken install fails loudly
 import numpy as np
 import pytest
-import robosuite
 import torch
 
-from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, make_importable,
-                      only_run_dir, run_inline, run_script)
+from conftest import (NET_TINY, REPO, assert_clean_error, assert_same_weights, load_script, only_run_dir,
+                      run_inline, run_script)
 
 SCRIPT = "dit1dlnet_robomimic"
 # Every script of the robomimic family: DiT1dLnet and the two baselines.
@@ -57,28 +58,60 @@ def random_rotvecs(n: int, seed: int = 0) -> np.ndarray:
     return axes * angles[:, None]
 
 
-def test_axis_angle_to_matrix_matches_scipy(rm):
-    from scipy.spatial.transform import Rotation
+def rodrigues(rotvec: np.ndarray) -> np.ndarray:
+    """(N, 3) axis * angle -> (N, 3, 3), written out here: R = I + sin(t) K + (1 - cos t) K^2, K the cross-product
+    matrix of the unit axis (the identity at angle 0)."""
+    matrices = []
+    for r in rotvec:
+        theta = np.linalg.norm(r)
+        if theta == 0:
+            matrices.append(np.eye(3))
+            continue
+        x, y, z = r / theta
+        k = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+        matrices.append(np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * k @ k)
+    return np.stack(matrices)
 
-    rotvec = random_rotvecs(200)
-    matrix = rm.axis_angle_to_matrix(rotvec)
-    np.testing.assert_allclose(matrix, Rotation.from_rotvec(rotvec).as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(matrix @ np.swapaxes(matrix, -1, -2), np.broadcast_to(np.eye(3), matrix.shape),
-                               atol=1e-12)
+
+def env_actions(rotvec: np.ndarray, seed: int = 2) -> np.ndarray:
+    """(N, 7) absolute env actions [pos, axis-angle, gripper] around the given axis-angles."""
+    rng = np.random.default_rng(seed)
+    return np.concatenate([rng.normal(size=(len(rotvec), 3)), rotvec, rng.choice([-1.0, 1.0], (len(rotvec), 1))],
+                          axis=1)
+
+
+def test_env_to_policy_action_is_position_6d_rotation_gripper(rm):
+    """The policy's 10 dims: the position, the first two columns of the rotation matrix (Zhou et al.), the gripper.
+    A quarter turn about z, by hand: its columns are (0, 1, 0) and (-1, 0, 0); then random rotations against
+    Rodrigues' formula."""
+    quarter = rm.env_to_policy_action(np.array([[0.1, -0.2, 0.3, 0, 0, np.pi / 2, -1.0]]))
+    np.testing.assert_allclose(quarter, [[0.1, -0.2, 0.3, 0, 1, 0, -1, 0, 0, -1.0]], atol=1e-12)
+    action = env_actions(random_rotvecs(200))
+    policy = rm.env_to_policy_action(action)
+    assert policy.shape == (200, 10)
+    np.testing.assert_array_equal(policy[:, [0, 1, 2, 9]], action[:, [0, 1, 2, 6]])
+    matrix = rodrigues(action[:, 3:6])
+    np.testing.assert_allclose(policy[:, 3:6], matrix[:, :, 0], atol=1e-12)
+    np.testing.assert_allclose(policy[:, 6:9], matrix[:, :, 1], atol=1e-12)
 
 
 def test_rotation_round_trips(rm):
-    rotvec = random_rotvecs(200)
-    matrix = rm.axis_angle_to_matrix(rotvec)
-    back = rm.matrix_to_axis_angle(matrix)
-    # axis-angle is unique below pi; at pi, r and -r are the same rotation
-    below_pi = np.linalg.norm(rotvec, axis=1) < np.pi - 1e-3
-    np.testing.assert_allclose(back[below_pi], rotvec[below_pi], atol=1e-9)
-    np.testing.assert_allclose(rm.axis_angle_to_matrix(back), matrix, atol=1e-9)
+    """policy_to_env_action undoes env_to_policy_action: the same axis-angle below pi (its angle in [0, pi]), the same
+    rotation at pi, where r and -r are one rotation. The 6D representation is the matrix's first two columns, and
+    any 6 numbers near them give a proper rotation near it (Gram-Schmidt)."""
+    action = env_actions(random_rotvecs(200))
+    back = rm.policy_to_env_action(rm.env_to_policy_action(action))
+    assert back.shape == (200, 7)
+    np.testing.assert_allclose(back[:, [0, 1, 2, 6]], action[:, [0, 1, 2, 6]], atol=1e-12)
+    angle = np.linalg.norm(action[:, 3:6], axis=1)
+    below_pi = angle < np.pi - 1e-3
+    np.testing.assert_allclose(back[below_pi, 3:6], action[below_pi, 3:6], atol=1e-9)
+    np.testing.assert_allclose(rodrigues(back[:, 3:6]), rodrigues(action[:, 3:6]), atol=1e-9)
+    assert np.linalg.norm(back[:, 3:6], axis=1).max() <= np.pi + 1e-9
+    matrix = rodrigues(action[:, 3:6])
     rot6d = rm.matrix_to_rotation_6d(matrix)
-    np.testing.assert_array_equal(rot6d[:, :3], matrix[:, :, 0])  # the first two columns (Zhou et al.)
+    np.testing.assert_array_equal(rot6d, np.concatenate([matrix[:, :, 0], matrix[:, :, 1]], axis=1))
     np.testing.assert_allclose(rm.rotation_6d_to_matrix(rot6d), matrix, atol=1e-12)
-    # any predicted 6 numbers give a proper rotation, and a noisy 6D stays close to its rotation
     noisy = rm.rotation_6d_to_matrix(rot6d + np.random.default_rng(1).normal(0, 1e-3, rot6d.shape))
     np.testing.assert_allclose(noisy @ np.swapaxes(noisy, -1, -2), np.broadcast_to(np.eye(3), noisy.shape),
                                atol=1e-12)
@@ -87,19 +120,21 @@ def test_rotation_round_trips(rm):
 
 
 def test_action_conversion_round_trip_two_arms(rm):
-    rng = np.random.default_rng(2)
     rotvec = random_rotvecs(60).reshape(30, 2, 3)
-    env_action = np.concatenate([rng.normal(size=(30, 2, 3)), rotvec, rng.choice([-1.0, 1.0], (30, 2, 1))], axis=-1)
+    env_action = np.stack([env_actions(rotvec[:, arm], seed=arm) for arm in range(2)], axis=1)
     env_action = env_action.reshape(30, 14)  # transport: 2 arms x [pos, axis-angle, gripper]
     policy_action = rm.env_to_policy_action(env_action)
     assert policy_action.shape == (30, 20)
+    for arm in range(2):
+        np.testing.assert_allclose(policy_action[:, 10 * arm + 3:10 * arm + 6],
+                                   rodrigues(rotvec[:, arm])[:, :, 0], atol=1e-12)
     back = rm.policy_to_env_action(policy_action[:, None])[:, 0]  # (N, 1, 20) chunks convert the same way
     assert back.shape == (30, 14)
     for arm in range(2):
         cols = slice(7 * arm, 7 * arm + 7)
         np.testing.assert_allclose(back[:, cols][:, [0, 1, 2, 6]], env_action[:, cols][:, [0, 1, 2, 6]], atol=1e-12)
-        np.testing.assert_allclose(rm.axis_angle_to_matrix(back[:, cols][:, 3:6]),
-                                   rm.axis_angle_to_matrix(env_action[:, cols][:, 3:6]), atol=1e-9)
+        np.testing.assert_allclose(rodrigues(back[:, cols][:, 3:6]), rodrigues(env_action[:, cols][:, 3:6]),
+                                   atol=1e-9)
 
 
 # -------------------------------------------------------------------------------------------------- configuration
@@ -139,8 +174,7 @@ def test_loader_matches_the_file(rm, lift_hdf5):
     np.testing.assert_allclose(data["obs"], obs, atol=1e-6)
     back = rm.policy_to_env_action(data["action"].astype(np.float64))
     np.testing.assert_allclose(back[:, [0, 1, 2, 6]], actions_abs[:, [0, 1, 2, 6]], atol=1e-6)
-    np.testing.assert_allclose(rm.axis_angle_to_matrix(back[:, 3:6]), rm.axis_angle_to_matrix(actions_abs[:, 3:6]),
-                               atol=1e-5)
+    np.testing.assert_allclose(rodrigues(back[:, 3:6]), rodrigues(actions_abs[:, 3:6]), atol=1e-5)
 
 
 def damaged_copy(src: Path, dst: Path, damage) -> Path:
@@ -172,27 +206,15 @@ def _nan_obs(f):
     f["data/demo_0/obs/object"][3, 0] = np.nan
 
 
-def _delta_only(f, keep_states=True):
+def _delta_only(f):
     """A file like robomimic's own: delta `actions` and `states`, no actions_abs."""
     for name in [k for k in f["data"] if k.startswith("demo_")]:
         del f[f"data/{name}/actions_abs"]
-        if not keep_states:
-            del f[f"data/{name}/states"]
-
-
-def _short_states(f):
-    _delta_only(f)
-    states = f["data/demo_0/states"][()]
-    del f["data/demo_0/states"]
-    f["data/demo_0/states"] = states[:-1]
 
 
 @pytest.mark.parametrize("damage,fragments", [
     (lambda f: [f["data/demo_0"].__delitem__(k) for k in ("actions_abs", "actions")],
-     ["'data/demo_0/actions_abs'", "'actions' and 'states'", "absolute",
-      "generate_robomimic_demos.py --task lift --quality ph"]),
-    (lambda f: _delta_only(f, keep_states=False), ["'data/demo_0/actions_abs'", "'actions' and 'states'"]),
-    (_short_states, ["'data/demo_0/states'", "shape", "one simulator state per action"]),
+     ["'data/demo_0/actions_abs'", "absolute", "scripts/convert_robomimic_to_absolute.py"]),
     (lambda f: f["data/demo_1/obs"].__delitem__("object"), ["'data/demo_1/obs/object'"]),
     (lambda f: f["data"].attrs.__delitem__("env_args"), ["'env_args'"]),
     (lambda f: f["data"].attrs.__setitem__("env_args", "{not json"), ["'env_args'", "not JSON"]),
@@ -203,8 +225,8 @@ def _short_states(f):
     (_short_obs, ["'data/demo_1/obs/robot0_eef_pos'", "shape"]),
     (_nan_obs, ["'data/demo_0/obs/object'", "NaN"]),
     (lambda f: [f["data"].__delitem__(k) for k in list(f["data"]) if k.startswith("demo_")], ["demo_<i>"]),
-], ids=["no-actions", "delta-without-states", "states-rows", "no-obs-key", "no-env-args", "env-args-not-json",
-        "other-env", "no-env-kwargs", "actions-shape", "obs-rows", "nan", "no-demos"])
+], ids=["no-actions", "no-obs-key", "no-env-args", "env-args-not-json", "other-env", "no-env-kwargs",
+        "actions-shape", "obs-rows", "nan", "no-demos"])
 def test_malformed_file_names_the_problem(rm, lift_hdf5, tmp_path, damage, fragments):
     path = damaged_copy(lift_hdf5, tmp_path / "damaged.hdf5", damage)
     with pytest.raises(rm.UserError) as exc:
@@ -215,69 +237,27 @@ def test_malformed_file_names_the_problem(rm, lift_hdf5, tmp_path, damage, fragm
         assert fragment in message, message
 
 
-def test_delta_conversion_matches_robosuites_delta_controller(rm):
-    """delta_to_absolute_actions gives the world-frame target that robosuite's default controller (OSC_POSE, delta,
-    base frame, as robomimic's datasets were recorded) computes from the same state and delta action: on Lift, and
-    on TwoArmTransport, whose robot bases are turned by +-90 degrees. The deltas go beyond +-1 to cover clipping."""
-    from robosuite.controllers import load_composite_controller_config
-
-    for env_name, robots in (("Lift", "Panda"), ("TwoArmTransport", ["Panda", "Panda"])):
-        kwargs = dict(robots=robots, has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
-                      ignore_done=True)
-        delta_config = load_composite_controller_config(controller="BASIC", robot="Panda")  # robosuite's default
-        delta_env = robosuite.make(env_name, **kwargs, controller_configs=delta_config)
-        abs_env = rm.make_env({"env_name": env_name, "type": 1, "env_kwargs": kwargs})
-        abs_env.reset()
-        rng = np.random.default_rng(0)
-        try:
-            for _ in range(3):
-                delta_env.reset()
-                for _ in range(3):  # move away from the reset pose
-                    delta_env.step(rng.uniform(-1, 1, size=delta_env.action_dim))
-                state = delta_env.sim.get_state().flatten()
-                deltas = rng.uniform(-1.5, 1.5, size=(1, 7 * len(delta_env.robots)))
-                ours = rm.delta_to_absolute_actions(abs_env, state[None], deltas)[0]
-                delta_env.sim.set_state_from_flattened(state)
-                delta_env.sim.forward()
-                for r, robot in enumerate(delta_env.robots):
-                    controller = robot.part_controllers["right"]
-                    controller.update(force=True)
-                    controller.reset_goal()
-                    controller.set_goal(deltas[0, 7 * r:7 * r + 6])
-                    world_pos = controller.origin_pos + controller.origin_ori @ controller.goal_pos
-                    world_rot = controller.origin_ori @ controller.goal_ori
-                    np.testing.assert_allclose(ours[7 * r:7 * r + 3], world_pos, atol=1e-6)
-                    np.testing.assert_allclose(rm.axis_angle_to_matrix(ours[7 * r + 3:7 * r + 6]), world_rot,
-                                               atol=1e-6)
-                    assert ours[7 * r + 6] == deltas[0, 7 * r + 6]  # the gripper command is unchanged
-        finally:
-            delta_env.close()
-            abs_env.close()
-
-
-def test_file_with_only_delta_actions_is_converted(rm, lift_hdf5, tmp_path):
-    """Without actions_abs (robomimic's own files), the loader converts the delta `actions` along the `states`: the
-    result is the recorded absolute command wherever the delta was not clipped, and replays to success."""
+@each_script
+def test_file_without_actions_abs_is_one_line_naming_the_conversion(script, lift_hdf5, tmp_path):
+    """robomimic's own files hold only the delta `actions`: a script that learns absolute actions stops with one line
+    that gives the command adding actions_abs (scripts/convert_robomimic_to_absolute.py, tested in
+    test_robomimic_conversion.py), before any run folder is made. DiffusionBC's --action-space delta (its default)
+    learns the delta actions themselves, so it reads such a file as it is."""
     path = damaged_copy(lift_hdf5, tmp_path / "delta_only.hdf5", _delta_only)
-    converted = rm.load_robomimic_hdf5(str(path), "lift-ph", LIFT_KEYS)
-    recorded = rm.load_robomimic_hdf5(str(lift_hdf5), "lift-ph", LIFT_KEYS)
-    np.testing.assert_array_equal(converted["obs"], recorded["obs"])
-    np.testing.assert_array_equal(converted["episode_ends"], recorded["episode_ends"])
-    with h5py.File(lift_hdf5, "r") as f:
-        deltas = np.concatenate([f[f"data/demo_{i}/actions"][()] for i in range(2)])
-        env_args = json.loads(f["data"].attrs["env_args"])
-        states, model_file = f["data/demo_0/states"][()], f["data/demo_0"].attrs["model_file"]
-    unclipped = np.all(np.abs(deltas[:, :6]) < 1 - 1e-6, axis=1)
-    assert unclipped.mean() > 0.5, unclipped.mean()
-    np.testing.assert_allclose(converted["action"][unclipped], recorded["action"][unclipped], atol=1e-5)
-    env = rm.make_env(env_args)
-    try:
-        reset_to_demo(env, model_file, states[0])
-        for action in rm.policy_to_env_action(converted["action"][:recorded["episode_ends"][0]].astype(np.float64)):
-            env.step(action)
-        assert env._check_success()
-    finally:
-        env.close()
+    absolute = ["--action-space", "absolute"] if script == "diffusion_bc_robomimic" else []
+    proc = run(["--dataset-path", path, *absolute], cwd=tmp_path, script=script, inline=True)
+    assert_clean_error(proc, f"{path} has no 'data/demo_0/actions_abs'",
+                       f"`python scripts/convert_robomimic_to_absolute.py {path}`")
+    assert not (tmp_path / "runs").exists()
+    if script == "diffusion_bc_robomimic":
+        dbc = load_script(script)
+        data = dbc.load_dataset(dbc.Args(dataset_path=str(path)))
+        with h5py.File(lift_hdf5, "r") as f:
+            recorded = np.concatenate([f[f"data/demo_{i}/actions"][()] for i in range(2)])
+            ends = np.cumsum([f[f"data/demo_{i}"].attrs["num_samples"] for i in range(2)])
+        np.testing.assert_array_equal(data["action"], recorded.astype(np.float32))
+        np.testing.assert_array_equal(data["episode_ends"], ends)
+        np.testing.assert_array_equal(data["obs"], dbc.load_dataset(dbc.Args(dataset_path=str(lift_hdf5)))["obs"])
 
 
 def test_dataset_identity_is_the_absolute_path_and_the_size(rm, lift_hdf5, monkeypatch):
@@ -301,17 +281,18 @@ def test_missing_key_is_one_clean_error_line(lift_hdf5, tmp_path):
 
 @each_script
 def test_no_dataset_anywhere_and_download_fails(script, tmp_path):
-    """A copy of the script with no data/ or ../shared/data beside it, and an unreachable download URL."""
+    """A copy of the script with no data/ beside it or in the working directory, and an unreachable download
+    URL."""
     home = tmp_path / "project"
     home.mkdir()
     shutil.copyfile(REPO / f"{script}.py", home / f"{script}.py")
     proc = run(["--env-id", "square-mh", "--dataset-url", "http://127.0.0.1:9/v1.5"], cwd=home, script=script,
                script_dir=home, inline=True)
-    assert_clean_error(proc, "no robomimic dataset found", "data/robomimic/square/mh/low_dim_v15.hdf5",
-                       "shared/data/robomimic/square/mh/low_dim_v15.hdf5",
-                       "http://127.0.0.1:9/v1.5/square/mh/low_dim_v15.hdf5",
-                       "python scripts/generate_robomimic_demos.py --task square --quality mh --num-demos 200",
-                       "--dataset-path")
+    error = assert_clean_error(proc, "no robomimic dataset found", f"{home}/data/robomimic/square/mh/low_dim_v15.hdf5",
+                               "http://127.0.0.1:9/v1.5/square/mh/low_dim_v15.hdf5",
+                               "python scripts/generate_robomimic_demos.py --task square --quality mh --num-demos 200",
+                               "--dataset-path")
+    assert "shared" not in error  # only data/ in the working directory and beside the script (both in home here)
     assert not (home / "runs").exists() and not (home / "data").exists()
 
 
@@ -333,112 +314,174 @@ def reset_to_demo(env, model_file: str, state: np.ndarray):
             controller.update_initial_joints(env.sim.data.qpos[controller.qpos_index])
 
 
-def test_observation_and_replay_in_robosuite(rm, lift_hdf5):
-    """The env built from env_args gives the dataset's observations, and the recorded actions_abs, converted to the
-    policy's 10 dims and back, replay to success along the recorded states."""
+def lift_env_args(lift_hdf5) -> dict:
     with h5py.File(lift_hdf5, "r") as f:
-        env_args = json.loads(f["data"].attrs["env_args"])
+        return json.loads(f["data"].attrs["env_args"])
+
+
+def test_observation_and_replay_in_robosuite(rm, lift_hdf5):
+    """RobosuiteEnv, the gymnasium env the evaluation steps, gives the dataset's observations, and the recorded
+    actions_abs, converted to the policy's 10 dims and back, replay to success along the recorded states: each step
+    terminates, with reward 1 and info["success"], exactly where the file recorded the task solved (its rewards)."""
+    with h5py.File(lift_hdf5, "r") as f:
         demo = f["data/demo_0"]
         states, actions, model_file = demo["states"][()], demo["actions_abs"][()], demo.attrs["model_file"]
-        obs = np.concatenate([demo["obs"][k][()] for k in LIFT_KEYS], axis=1)
-    env = rm.make_env(env_args)
+        obs, solved = np.concatenate([demo["obs"][k][()] for k in LIFT_KEYS], axis=1), demo["rewards"][()] == 1
+    env = rm.RobosuiteEnv(lift_env_args(lift_hdf5), LIFT_KEYS, 19, 7)
+    assert env.env is None  # robosuite's env is built at the first reset, in the vector env's worker process
     try:
-        reset_to_demo(env, model_file, states[0])
-        np.testing.assert_allclose(rm.obs_to_vector(env._get_observations(force_update=True), LIFT_KEYS), obs[0],
+        env.reset(seed=0)
+        reset_to_demo(env.env, model_file, states[0])
+        np.testing.assert_allclose(rm.obs_to_vector(env.env._get_observations(force_update=True), LIFT_KEYS), obs[0],
                                    atol=1e-5)
         replayed = rm.policy_to_env_action(rm.env_to_policy_action(actions))
-        worst_qpos, worst_obs = 0.0, 0.0
+        worst_qpos, worst_obs, terminated_at = 0.0, 0.0, []
         for t, action in enumerate(replayed):
-            step_obs, _, _, _ = env.step(action)
+            step_obs, reward, terminated, truncated, info = env.step(action)
+            assert step_obs.dtype == np.float32 and env.observation_space.contains(step_obs)
+            assert reward == float(terminated) and info == {"success": terminated} and not truncated
+            terminated_at.append(terminated)
             if t + 1 < len(states):
-                qpos = env.sim.get_state().flatten()[1:1 + env.sim.model.nq]
-                worst_qpos = max(worst_qpos, np.abs(qpos - states[t + 1, 1:1 + env.sim.model.nq]).max())
-                worst_obs = max(worst_obs, np.abs(rm.obs_to_vector(step_obs, LIFT_KEYS) - obs[t + 1]).max())
-        assert env._check_success()
+                qpos = env.env.sim.get_state().flatten()[1:1 + env.env.sim.model.nq]
+                worst_qpos = max(worst_qpos, np.abs(qpos - states[t + 1, 1:1 + env.env.sim.model.nq]).max())
+                worst_obs = max(worst_obs, np.abs(step_obs - obs[t + 1]).max())
+        assert solved.any() and terminated_at == solved.tolist()
         assert worst_qpos < 1e-3 and worst_obs < 1e-2, (worst_qpos, worst_obs)
-        # episode seeds: the same seed gives the same start, another seed another one
-        starts = []
-        for seed in (7, 7, 8):
-            rm.seed_env(env, seed)
-            starts.append(rm.obs_to_vector(env.reset(), LIFT_KEYS))
-        np.testing.assert_array_equal(starts[0], starts[1])
-        assert np.abs(starts[0] - starts[2]).max() > 1e-3
     finally:
         env.close()
 
 
-def test_a_simulator_error_ends_its_episode_as_a_failure(rm):
-    seeds = [100000, 100001, 100002]
-    obs = np.zeros((3, 2), dtype=np.float32)
-    done, success, errors = np.zeros(3, dtype=bool), np.zeros(3, dtype=bool), {}
-    ok = {"obs": np.ones(2, dtype=np.float32), "success": False, "frame": None, "error": None, "render_error": None}
-    replies = {0: ok, 1: {**ok, "obs": None, "error": "MujocoException: unstable"}, 2: {**ok, "success": True}}
-    assert rm.take_replies(replies, seeds, obs, done, success, {}, errors) == 2
-    assert done.tolist() == [False, True, True] and success.tolist() == [False, False, True]
-    assert errors == {"100001": "MujocoException: unstable"}
-    np.testing.assert_array_equal(obs[[0, 2]], 1.0)
-
-
-@pytest.fixture
-def importable_rm(rm, monkeypatch):
-    return make_importable(monkeypatch, SCRIPT, rm)
-
-
-@pytest.fixture
-def two_lift_envs(importable_rm, lift_hdf5):
-    """Two Lift env processes, each reset once (so each has built its env)."""
-    with h5py.File(lift_hdf5, "r") as f:
-        env_args = json.loads(f["data"].attrs["env_args"])
-    envs = importable_rm.RobosuiteVectorEnv(2, env_args, LIFT_KEYS)
+def test_seeded_reset_starts_the_same_episode_in_any_env(rm, lift_hdf5):
+    """reset(seed=s) of RobosuiteEnv starts the episode that a fresh robosuite env starts at its first reset with its
+    generator seeded with s (seed_env), whatever episodes the env played before: so an episode seed gives the same
+    start in whichever worker process plays it. Another seed starts another episode."""
+    env_args = lift_env_args(lift_hdf5)
+    env, fresh = rm.RobosuiteEnv(env_args, LIFT_KEYS, 19, 7), rm.make_env(env_args)
     try:
-        replies = envs.reset({0: 100000, 1: 100001}, set())
-        assert [r["error"] for r in replies.values()] == [None, None]
-        yield envs
+        env.reset(seed=8)
+        for _ in range(3):
+            env.step(ABOVE_THE_TABLE)
+        starts = [env.reset(seed=seed)[0] for seed in (7, 8, 7)]
+        rm.seed_env(fresh, 7)
+        np.testing.assert_array_equal(starts[0], rm.obs_to_vector(fresh.reset(), LIFT_KEYS))
+        np.testing.assert_array_equal(starts[0], starts[2])
+        assert np.abs(starts[0] - starts[1]).max() > 1e-3
+        assert starts[0].dtype == np.float32 and env.observation_space.contains(starts[0])
     finally:
-        envs.close()
+        env.close()
+        fresh.close()
+
+
+def test_episode_guard_ends_an_episode_at_a_simulator_error(rm, lift_hdf5):
+    """EpisodeGuard around RobosuiteEnv: a step whose simulator raises ends the episode (terminated, the last good
+    observation, the error's first line in info["error"]); the ended episode is not stepped again, and the next reset
+    starts a normal episode. An env that cannot be built fails its reset the same way."""
+    guard = rm.EpisodeGuard(rm.RobosuiteEnv(lift_env_args(lift_hdf5), LIFT_KEYS, 19, 7))
+    try:
+        guard.reset(seed=0)
+        good, *_ = guard.step(ABOVE_THE_TABLE)
+        robosuite_step, calls = guard.env.env.step, []
+
+        def unstable(action):
+            calls.append(action)
+            raise ValueError("MuJoCo is unstable\nat time 1.0")
+
+        guard.env.env.step = unstable
+        for _ in range(2):
+            obs, reward, terminated, truncated, info = guard.step(ABOVE_THE_TABLE)
+            np.testing.assert_array_equal(obs, good)
+            assert (reward, terminated, truncated) == (0.0, True, False)
+            assert info == {"error": "ValueError: MuJoCo is unstable"}
+        assert len(calls) == 1  # the ended episode's second step did not reach the simulator
+        guard.env.env.step = robosuite_step
+        start, info = guard.reset(seed=0)
+        assert info == {} and np.abs(start - good).max() > 0
+        assert guard.step(ABOVE_THE_TABLE)[2:] == (False, False, {"success": False})
+    finally:
+        guard.close()
+    broken = rm.EpisodeGuard(rm.RobosuiteEnv({"env_name": "NoSuchRobosuiteEnv", "type": 1, "env_kwargs": {}},
+                                             LIFT_KEYS, 19, 7))
+    obs, info = broken.reset(seed=0)
+    assert obs.shape == (19,) and not obs.any() and "NoSuchRobosuiteEnv" in info["error"]
+    assert broken.step(ABOVE_THE_TABLE)[2] is True
 
 
 ABOVE_THE_TABLE = np.array([-0.1, 0.0, 1.0, np.pi, 0.0, 0.0, -1.0])  # an absolute action: gripper down, open
 
 
-def test_a_killed_env_process_fails_its_episode_and_is_restarted(two_lift_envs):
-    """An env process killed mid-episode (as the out-of-memory killer does) ends that episode with an error that
-    suggests --num-envs; the other env goes on, and the restarted worker takes the next episode."""
+@pytest.fixture
+def two_lift_envs(rm, lift_hdf5):
+    """Two Lift env processes as evaluate() builds them (gymnasium's AsyncVectorEnv, forkserver, autoreset off), each
+    reset once (so each has built its env)."""
+    env_args, guard, adapter = lift_env_args(lift_hdf5), rm.EpisodeGuard, rm.RobosuiteEnv
+    envs = gym.vector.AsyncVectorEnv(
+        [lambda: guard(gym.wrappers.TimeLimit(adapter(env_args, LIFT_KEYS, 19, 7), 10)) for _ in range(2)],
+        context="forkserver", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    try:
+        obs, info = rm.vector_call(envs, "reset", seed=[100000, 100001])
+        assert obs.shape == (2, 19) and "error" not in info
+        yield envs
+    finally:
+        for process in envs.processes:  # whatever a test left stopped or running
+            if process.is_alive():
+                process.kill()
+        envs.close(terminate=True)
+
+
+def assert_one_line_about_a_worker(exc, method: str):
+    message = str(exc)
+    assert "\n" not in message
+    assert f"an evaluation env process stopped or hung in {method}" in message and "--num-envs" in message, message
+
+
+def test_a_killed_env_process_is_one_line(rm, two_lift_envs):
+    """An env process killed mid-episode (as the out-of-memory killer does) ends the evaluation with one line that
+    suggests --num-envs (the run's checkpoint of that step was written before, for --resume), and takes the other
+    env process down with it."""
     envs = two_lift_envs
-    envs.procs[1].kill()
-    envs.procs[1].join()
-    replies = envs.step({0: ABOVE_THE_TABLE, 1: ABOVE_THE_TABLE}, set())
-    assert replies[0]["error"] is None and replies[0]["obs"].shape == (19,)
-    assert "the env process stopped" in replies[1]["error"] and "--num-envs" in replies[1]["error"]
-    assert envs.procs[1].is_alive()
-    replies = envs.reset({1: 100002}, set())
-    assert replies[1]["error"] is None and replies[1]["obs"].shape == (19,)
+    envs.processes[1].kill()
+    envs.processes[1].join()
+    with pytest.raises(rm.UserError) as exc:
+        rm.vector_call(envs, "step", np.stack([ABOVE_THE_TABLE] * 2))
+    assert_one_line_about_a_worker(exc.value, "step")
+    assert envs.closed and not any(p.is_alive() for p in envs.processes)
 
 
-def test_a_hung_env_process_times_out_fails_its_episode_and_is_restarted(two_lift_envs):
-    """A worker that stops answering (here: stopped with SIGSTOP) is given up after REPLY_TIMEOUT_S, restarted, and
-    its episode fails, instead of hanging the training run."""
+def test_a_stopped_env_process_is_one_line_after_the_reply_timeout(rm, two_lift_envs, monkeypatch):
+    """A worker that stops answering (here: stopped with SIGSTOP) is given up after REPLY_TIMEOUT_S with one line,
+    instead of hanging the training run, and no env process is left behind. A rescue timer kills the stopped worker
+    after 30 s, so that a vector_call that waits for it fails this test instead of hanging the suite."""
     import signal
+    import threading
 
     envs = two_lift_envs
-    assert envs.REPLY_TIMEOUT_S >= 60  # the default leaves a slow reset (which builds the env) alone
-    envs.REPLY_TIMEOUT_S = 3  # a step takes milliseconds
-    hung = envs.procs[1]
-    os.kill(hung.pid, signal.SIGSTOP)
-    replies = envs.step({0: ABOVE_THE_TABLE, 1: ABOVE_THE_TABLE}, set())
-    assert replies[0]["error"] is None
-    assert "no reply within 3 s" in replies[1]["error"]
-    assert envs.procs[1] is not hung and envs.procs[1].is_alive()
-    hung.join(timeout=10)
-    assert not hung.is_alive()  # the stopped worker was killed, not left behind
-    envs.REPLY_TIMEOUT_S = 300  # the restarted worker builds its env at this reset
-    replies = envs.reset({1: 100002}, set())
-    assert replies[1]["error"] is None and replies[1]["obs"].shape == (19,)
+    assert rm.REPLY_TIMEOUT_S >= 60  # the default leaves a slow reset (which builds the env) alone
+    monkeypatch.setattr(rm, "REPLY_TIMEOUT_S", 2)  # a step takes milliseconds
+    stopped = envs.processes[1]
+    os.kill(stopped.pid, signal.SIGSTOP)
+    rescued = threading.Event()
+
+    def rescue():
+        rescued.set()
+        os.kill(stopped.pid, signal.SIGKILL)
+
+    timer = threading.Timer(30, rescue)
+    timer.start()
+    try:
+        with pytest.raises(rm.UserError) as exc:
+            rm.vector_call(envs, "step", np.stack([ABOVE_THE_TABLE] * 2))
+    finally:
+        timer.cancel()
+    assert not rescued.is_set(), "vector_call waited for the stopped worker until the rescue timer killed it"
+    assert_one_line_about_a_worker(exc.value, "step")
+    assert "TimeoutError" in str(exc.value)
+    stopped.join(timeout=10)
+    assert envs.closed and not any(p.is_alive() for p in envs.processes)
 
 
-def test_an_evaluation_where_every_episode_errors_fails_loudly(importable_rm):
-    """A systematic failure (here: an env that cannot be built) must not become a 0.0 success rate."""
-    rm = importable_rm
+def test_an_evaluation_where_every_episode_errors_fails_loudly(rm):
+    """A systematic failure (here: an env that cannot be built, in every worker) must not become a 0.0 success
+    rate."""
     args = rm.Args(eval_episodes=2, num_envs=2, max_episode_steps=5, horizon=4, obs_steps=2, action_steps=2,
                    diffusion_steps=2)
     env_args = {"env_name": "NoSuchRobosuiteEnv", "type": 1, "env_kwargs": {"robots": "Panda"}}
@@ -451,7 +494,7 @@ def test_an_evaluation_where_every_episode_errors_fails_loudly(importable_rm):
 
 # ------------------------------------------------------------------------------------------------------------ runs
 @each_script
-def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, lift_hdf5, tmp_path):
+def test_train_save_resume_matches_uninterrupted_run_and_evaluate_checkpoint(rm, script, lift_hdf5, tmp_path):
     flags = ["--env-id", "lift-ph", "--dataset-path", lift_hdf5, "--seed", "5", "--save-model"]
     proc = run(flags + ["--keep-checkpoints"], cwd=tmp_path, script=script)
     assert proc.returncode == 0, proc.stderr
@@ -507,24 +550,29 @@ def test_train_save_resume_matches_uninterrupted_run_and_eval_only(rm, script, l
     proc = run(["--env-id", "can-ph", "--dataset-path", lift_hdf5, "--resume", middle], cwd=tmp_path, script=script,
                inline=True)
     assert_clean_error(proc, "--env-id lift-ph (you passed can-ph)")
-    # eval-only needs no dataset and no --env-id: the env comes from the checkpoint's env_args; video when a
-    # renderer works
+    # benchmarks/evaluate_checkpoint.py needs no dataset: the env comes from the checkpoint's env_args, every flag
+    # defaults to the run's own (here --dataset-path points nowhere, and no data/ is in the working directory);
+    # video when a renderer works
     elsewhere = tmp_path / "no_data"
     elsewhere.mkdir()
-    proc = run(["--eval-only", "--checkpoint", run_dir / "checkpoint.pt", "--dataset-path", "/nonexistent.hdf5",
-                "--eval-episodes", "1", "--num-envs", "1", "--max-episode-steps", "10", "--num-threads", "1",
-                "--capture-video", "--video-episodes", "1"], cwd=elsewhere, tiny=False, script=script)
+    checkpoint = run_dir / "checkpoint.pt"
+    proc = run_script("evaluate_checkpoint", [checkpoint, "--dataset-path", "/nonexistent.hdf5", "--capture-video",
+                                              "--video-episodes", "1"], cwd=elsewhere, tiny=False,
+                      script_dir=REPO / "benchmarks")
     assert proc.returncode == 0, proc.stderr
+    assert "step=4 score=" in proc.stdout
     eval_dir = only_run_dir(elsewhere)
-    assert eval_dir.name.startswith(f"lift-ph__{script}__")
+    assert eval_dir.name.startswith(f"lift-ph__{script}__5__") and eval_dir.name.endswith("__eval")
     evaluated = json.loads((eval_dir / "eval.json").read_text())
-    assert evaluated["evaluations"][0]["step"] == 4 and evaluated["evaluations"][0]["errors"] == {}
+    [again] = evaluated["evaluations"]
+    assert again["step"] == 4 and again["errors"] == {} and again["checkpoint"] == str(checkpoint.resolve())
     assert evaluated["dataset"] == report["dataset"]  # the checkpoint's training data, though none is in reach
-    # eval-only reproduces the run's own last evaluation episode for episode, down to the final states, which
-    # tell two policies apart where 10-step episodes all fail: the step-2 and step-4 policies end elsewhere
+    # it repeats the run's own last evaluation episode for episode, down to the final states, which tell two
+    # policies apart where 10-step episodes all fail: the step-2 and step-4 policies end elsewhere
     final = [e["final_obs"] for e in report["evaluations"]]
-    assert evaluated["evaluations"][0]["successes"] == report["evaluations"][-1]["successes"]
-    assert evaluated["evaluations"][0]["final_obs"] == final[-1]
+    last = report["evaluations"][-1]
+    assert (again["seeds"], again["scores"], again["successes"]) == (last["seeds"], last["scores"], last["successes"])
+    assert again["final_obs"] == final[-1]
     assert len(final[-1]) == 1 and len(final[-1][0]) == 19
     assert np.abs(np.array(final[0]) - np.array(final[1])).max() > 1e-6
     videos = list((eval_dir / "videos").glob("*.mp4")) if (eval_dir / "videos").exists() else []

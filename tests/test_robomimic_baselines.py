@@ -56,24 +56,26 @@ def test_diffusion_bc_learns_the_recorded_delta_actions(scripts, lift_hdf5):
 
 
 def test_delta_env_replays_the_recorded_delta_actions(scripts, lift_hdf5):
-    """The env DiffusionBC is evaluated in (robosuite's default delta controller) takes the file's delta actions to
-    the recorded states and to success: the velocity-control twin of test_observation_and_replay_in_robosuite."""
+    """The env DiffusionBC is evaluated in (RobosuiteEnv on robosuite's default delta controller, as its evaluate()
+    builds it for --action-space delta) takes the file's delta actions to the recorded states and to success: the
+    velocity-control twin of test_observation_and_replay_in_robosuite."""
     dbc = scripts["diffusion_bc_robomimic"]
     with h5py.File(lift_hdf5, "r") as f:
         env_args = json.loads(f["data"].attrs["env_args"])
         demo = f["data/demo_0"]
         states, actions, model_file = demo["states"][()], demo["actions"][()], demo.attrs["model_file"]
-    env = dbc.make_env(env_args, action_space="delta")
+    env = dbc.RobosuiteEnv(env_args, LIFT_KEYS, 19, 7, controller="delta")
     try:
-        assert env.robots[0].part_controllers["right"].input_type == "delta"
-        reset_to_demo(env, model_file, states[0])
+        env.reset(seed=0)
+        assert env.env.robots[0].part_controllers["right"].input_type == "delta"
+        reset_to_demo(env.env, model_file, states[0])
         worst = 0.0
         for t, action in enumerate(actions):
-            env.step(action)
+            _, _, terminated, _, info = env.step(action)
             if t + 1 < len(states):
-                qpos = env.sim.get_state().flatten()[1:1 + env.sim.model.nq]
-                worst = max(worst, np.abs(qpos - states[t + 1, 1:1 + env.sim.model.nq]).max())
-        assert env._check_success()
+                qpos = env.env.sim.get_state().flatten()[1:1 + env.env.sim.model.nq]
+                worst = max(worst, np.abs(qpos - states[t + 1, 1:1 + env.env.sim.model.nq]).max())
+        assert terminated and info == {"success": True}
         assert worst < 1e-2, worst
     finally:
         env.close()
@@ -90,7 +92,7 @@ def test_table4_lift_ph_configuration_is_what_the_scripts_build(scripts, lift_hd
         args = script.Args(env_id="lift-ph", dataset_path=str(lift_hdf5))
         script.check_args(args)
         data = script.load_dataset(args)
-        obs_dim, action_dim = script.dims_of(data, None)
+        obs_dim, action_dim = data["obs"].shape[1], data["action"].shape[1]  # as the script's main reads them
         assert (obs_dim, action_dim) == (measured.obs_dim, measured.action_dim)
         assert (obs_dim, action_dim) == ((19, 7) if "DiffusionBC" in method else (19, 10))
         built = script.build_model(args, obs_dim, action_dim)

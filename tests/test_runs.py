@@ -1,6 +1,6 @@
-"""End-to-end runs of the three Push-T scripts with tiny flags: smoke, determinism, save/resume/eval-only and the EMA
-and learning-rate schedule on one set of subprocess runs per script, and every bad input a script must refuse
-cleanly, in the test process (conftest.run_inline)."""
+"""End-to-end runs of the three Push-T scripts with tiny flags: smoke, determinism, save/resume, evaluating the
+checkpoint again (benchmarks/evaluate_checkpoint.py) and the EMA and learning-rate schedule on one set of subprocess
+runs per script, and every bad input a script must refuse cleanly, in the test process (conftest.run_inline)."""
 import glob
 import json
 import os
@@ -29,9 +29,15 @@ def tensorboard_scalars(run_dir: Path, tag: str):
 
 # One set of runs per script, shared by the tests below, each checking other facts of them: a 4-step run that
 # evaluates and checkpoints at every step (lr 0.01 with 2 warm-up steps, so the schedule and the EMA have something
-# to show), the same run again with videos, a resume of the first from its step-2 checkpoint, and an eval-only of its
-# final checkpoint from a folder with no dataset in reach.
+# to show), the same run again with videos, a resume of the first from its step-2 checkpoint, and
+# benchmarks/evaluate_checkpoint.py on its final checkpoint from a folder with no dataset in reach.
 LR, WARMUP = 0.01, 2
+EVALUATE = REPO / "benchmarks" / "evaluate_checkpoint.py"
+
+
+def evaluate_checkpoint(args: list, cwd):
+    """`python benchmarks/evaluate_checkpoint.py args` from `cwd`, in this process (conftest.run_inline)."""
+    return run_inline(EVALUATE.stem, args, cwd=cwd, tiny=False, script_dir=EVALUATE.parent)
 
 
 @pytest.fixture(scope="module")
@@ -62,15 +68,17 @@ def pusht_runs(pusht_zarr, tmp_path_factory):
         losses = tensorboard_scalars(run_dir, "losses/loss")
         resumed = run_script(script, flags + ["--resume", middle], cwd=first)
         assert resumed.returncode == 0, resumed.stderr
-        # the normalizer statistics travel with the checkpoint: evaluate with no dataset anywhere in reach
-        evaluated = run_inline(script, ["--eval-only", "--checkpoint", run_dir / "checkpoint.pt", "--dataset-path",
-                                        "/nonexistent.zarr", "--eval-episodes", "2", "--num-envs", "2",
-                                        "--max-episode-steps", "16", "--num-threads", "1"], cwd=elsewhere, tiny=False)
+        # the normalizer statistics travel with the checkpoint: evaluate with no dataset anywhere in reach (and
+        # every other flag at the run's own value)
+        evaluated = evaluate_checkpoint([run_dir / "checkpoint.pt", "--dataset-path", "/nonexistent.zarr"],
+                                        cwd=elsewhere)
         assert evaluated.returncode == 0, evaluated.stderr
-        made[script] = {"proc": proc, "run_dir": run_dir, "report": report, "losses": losses, "final": final,
+        made[script] = {"proc": proc, "flags": flags, "run_dir": run_dir, "report": report,
+                        "losses": losses, "final": final,
                         "checkpoints": checkpoints, "again": only_run_dir(second), "resumed": resumed,
                         "resumed_final": torch.load(run_dir / "checkpoint.pt", weights_only=False),
                         "resumed_report": json.loads((run_dir / "eval.json").read_text()),
+                        "evaluated_dir": only_run_dir(elsewhere), "evaluated_proc": evaluated,
                         "evaluated": json.loads((only_run_dir(elsewhere) / "eval.json").read_text())}
         return made[script]
     return runs
@@ -119,7 +127,7 @@ def test_same_seed_same_losses_and_scores_with_videos_on(script, pusht_runs):
 
 
 @each_script
-def test_save_resume_matches_uninterrupted_run_and_eval_only(script, pusht_runs, pusht_zarr):
+def test_save_resume_matches_uninterrupted_run_and_evaluate_checkpoint(script, pusht_runs, pusht_zarr):
     runs = pusht_runs(script)
     assert runs["checkpoints"][2]["step"] == 2
     assert "resumed" in runs["resumed"].stdout
@@ -140,12 +148,51 @@ def test_save_resume_matches_uninterrupted_run_and_eval_only(script, pusht_runs,
     store = zarr.open(str(pusht_zarr), mode="r")
     ends = store["meta/episode_ends"][:]
     assert (dataset["episodes"], dataset["frames"]) == (len(ends), int(ends[-1])) and dataset["windows"] > 0
-    # eval-only, with no dataset in reach, scores the final checkpoint as the run's own last evaluation did
-    evaluated = runs["evaluated"]
-    assert evaluated["evaluations"][0]["step"] == 4
-    assert_same_pusht_scores(evaluated["evaluations"][0]["scores"], report["evaluations"][-1]["scores"])
-    assert evaluated["evaluations"][0]["successes"] == report["evaluations"][-1]["successes"]
+    # benchmarks/evaluate_checkpoint.py, with no dataset in reach, scores the final checkpoint as the run's own last
+    # evaluation did, by the script that wrote it, in a run folder of its own beside the cwd's runs/
+    evaluated, [last] = runs["evaluated"], runs["report"]["evaluations"][-1:]
+    assert runs["evaluated_dir"].name.startswith(f"pusht__{script}__3__") and runs["evaluated_dir"].name.endswith(
+        "__eval")
+    [evaluation] = evaluated["evaluations"]
+    assert evaluation["step"] == 4 and evaluation["checkpoint"] == str(runs["run_dir"] / "checkpoint.pt")
+    assert evaluation["seeds"] == last["seeds"] == [100000, 100001]
+    assert_same_pusht_scores(evaluation["scores"], last["scores"])
+    assert evaluation["successes"] == last["successes"]
+    assert evaluated["summary"]["last_step"] == 4 and evaluated["summary"]["last_score"] == evaluation["score"]
     assert evaluated["dataset"] == dataset  # the checkpoint's training data, though none is in reach here
+    assert f"step=4 score={evaluation['score']:.3f}" in runs["evaluated_proc"].stdout
+    assert tensorboard_scalars(runs["evaluated_dir"], "eval/score") == [(4, pytest.approx(evaluation["score"]))]
+
+
+@each_script
+def test_a_resumed_run_first_evaluates_the_step_its_eval_json_lacks(script, pusht_runs, tmp_path):
+    """The checkpoint is written before its evaluation: a run stopped during the evaluation of step 2 holds
+    checkpoint.pt of step 2 and an eval.json that ends at step 1. Resumed from checkpoint.pt, it evaluates step 2
+    first, with the scores and training time the uninterrupted run recorded, then trains on to the very weights,
+    EMA, optimizer and generator state of the uninterrupted run (the evaluation touched no training state)."""
+    runs = pusht_runs(script)
+    run_dir = tmp_path / "runs" / runs["run_dir"].name
+    shutil.copytree(runs["run_dir"], run_dir)
+    shutil.copyfile(run_dir / "checkpoint_2.pt", run_dir / "checkpoint.pt")
+    stopped = dict(runs["report"], evaluations=runs["report"]["evaluations"][:1])
+    (run_dir / "eval.json").write_text(json.dumps(stopped))
+    proc = run_inline(script, runs["flags"] + ["--resume", run_dir / "checkpoint.pt"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert f"resumed {run_dir / 'checkpoint.pt'} at step 2" in proc.stdout
+    assert only_run_dir(tmp_path) == run_dir  # in the run's own folder
+    evaluations = json.loads((run_dir / "eval.json").read_text())["evaluations"]
+    assert [e["step"] for e in evaluations] == [1, 2, 3, 4]
+    for mine, theirs in zip(runs["report"]["evaluations"], evaluations, strict=True):
+        assert_same_pusht_scores(theirs["scores"], mine["scores"])
+        assert theirs["successes"] == mine["successes"]
+    assert evaluations[1]["train_seconds"] == runs["report"]["evaluations"][1]["train_seconds"]
+    resumed = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert resumed["step"] == 4
+    assert_same_weights(runs["final"], resumed)
+    assert torch.equal(resumed["rng"]["generator"], runs["final"]["rng"]["generator"])
+    assert resumed["optimizer"]["state"].keys() == runs["final"]["optimizer"]["state"].keys()
+    for key, state in runs["final"]["optimizer"]["state"].items():
+        assert all(torch.equal(value, resumed["optimizer"]["state"][key][name]) for name, value in state.items())
 
 
 @each_script
@@ -157,15 +204,19 @@ def test_missing_dataset_path(script, tmp_path):
 
 
 @each_script
-def test_no_dataset_anywhere_and_download_fails(script, tmp_path):
-    """A copy of the script with no data/ or ../shared/data beside it, and an unreachable download URL."""
+def test_no_dataset_anywhere_and_download_fails(script, small_zarr, tmp_path):
+    """A copy of the script with no data/ beside it, run from its folder, and an unreachable download URL. The
+    dataset lies in ../shared/data, where the scripts no longer look: only data/ in the cwd and beside the script
+    (and --dataset-path)."""
     home = tmp_path / "project"
     home.mkdir()
     shutil.copyfile(REPO / f"{script}.py", home / f"{script}.py")
+    shutil.copytree(small_zarr, tmp_path / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr")
     proc = run_inline(script, ["--dataset-url", "http://127.0.0.1:9/pusht.zip"], cwd=home, script_dir=home)
-    line = assert_clean_error(proc, "no Push-T dataset found", "data/pusht/pusht_cchi_v7_replay.zarr",
-                              "shared/data/pusht/pusht_cchi_v7_replay.zarr", "http://127.0.0.1:9/pusht.zip")
-    assert "--dataset-path" in line
+    line = assert_clean_error(proc, "no Push-T dataset found",
+                              f"(tried {home / 'data' / 'pusht' / 'pusht_cchi_v7_replay.zarr'})",
+                              "http://127.0.0.1:9/pusht.zip")
+    assert "--dataset-path" in line and "shared" not in line
     assert not (home / "runs").exists() and not (home / "data").exists()
 
 
@@ -209,9 +260,13 @@ def test_not_a_zarr(script, tmp_path):
 
 
 COMMON_BAD_FLAGS = [
-    ("eval-only-no-ckpt", ["--eval-only"], ["--checkpoint"]),
     ("resume-missing", ["--resume", "missing.pt"], ["--resume missing.pt", "does not exist"]),
     ("other-env", ["--env-id", "kitchen"], ["--env-id kitchen"]),
+]
+# Bad environments: a run is one process on one device (torchrun sets WORLD_SIZE for each of its processes).
+BAD_ENVIRONMENTS = [
+    ("torchrun", {"WORLD_SIZE": "2", "RANK": "0", "LOCAL_RANK": "0"},
+     ["a run is one process on one device", "not torchrun", "benchmarks/paper_grid.py"]),
 ]
 BAD_FLAGS = {
     "dit1dlnet_pusht": [
@@ -230,13 +285,15 @@ BAD_FLAGS = {
         ("heads", ["--network", "transformer", "--trans-dim", "30"], ["--trans-dim 30", "--n-heads 16"]),
     ],
 }
-BAD_CASES = [pytest.param(script, flags, fragments, id=f"{script}-{name}")
-             for script in SCRIPTS for name, flags, fragments in COMMON_BAD_FLAGS + BAD_FLAGS[script]]
+BAD_CASES = [pytest.param(script, flags, {}, fragments, id=f"{script}-{name}")
+             for script in SCRIPTS for name, flags, fragments in COMMON_BAD_FLAGS + BAD_FLAGS[script]] + \
+    [pytest.param(script, [], env, fragments, id=f"{script}-{name}")
+     for script in SCRIPTS for name, env, fragments in BAD_ENVIRONMENTS]
 
 
-@pytest.mark.parametrize("script,flags,fragments", BAD_CASES)
-def test_incompatible_flags(script, pusht_zarr, tmp_path, flags, fragments):
-    proc = run_inline(script, ["--dataset-path", pusht_zarr, *flags], cwd=tmp_path)
+@pytest.mark.parametrize("script,flags,env,fragments", BAD_CASES)
+def test_incompatible_flags(script, pusht_zarr, tmp_path, flags, env, fragments):
+    proc = run_inline(script, ["--dataset-path", pusht_zarr, *flags], cwd=tmp_path, env=env)
     assert_clean_error(proc, *fragments)
     assert not (tmp_path / "runs").exists()
 
@@ -274,11 +331,12 @@ def test_diverging_training_stops_and_keeps_last_good_checkpoint(pusht_zarr, tmp
     proc = run_inline(script, ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "40",
                                "--learning-rate", "10", "--lr-warmup-steps", "0", "--batch-size", "16"],
                       cwd=tmp_path)
-    line = assert_clean_error(proc, "the loss became nan", "last good checkpoint")
+    line = assert_clean_error(proc, "the loss became nan", "its checkpoint of step", "--resume it")
     run_dir = only_run_dir(tmp_path)
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     failed_at = int(line.split("at step ")[1].split(";")[0])
-    assert ckpt["step"] < failed_at and f"step {ckpt['step']}" in line
+    assert ckpt["step"] < failed_at
+    assert f"its checkpoint of step {ckpt['step']} is kept in {Path('runs', run_dir.name, 'checkpoint.pt')}" in line
     assert all(torch.isfinite(t).all() for t in ckpt["model"].values())
 
 
@@ -297,8 +355,31 @@ def test_nan_loss_stops_without_touching_the_checkpoint(script, pusht_zarr, tmp_
     torch.save(poisoned, tmp_path / "poisoned.pt")
     before = ((run_dir / "checkpoint.pt").read_bytes(), (run_dir / "eval.json").read_text())
     proc = run_inline(script, flags + ["--resume", tmp_path / "poisoned.pt"], cwd=tmp_path)
-    assert_clean_error(proc, "the loss became nan at step 3", "last good checkpoint, step 2")
+    assert_clean_error(proc, "the loss became nan at step 3",
+                       f"its checkpoint of step 2 is kept in {Path('runs', run_dir.name)}/checkpoint.pt")
     assert ((run_dir / "checkpoint.pt").read_bytes(), (run_dir / "eval.json").read_text()) == before
+
+
+def test_a_run_stopped_in_an_evaluation_keeps_the_checkpoint_of_that_step(pusht_zarr, tmp_path):
+    """The checkpoint is written just before its evaluation. Resume from a copy of a step-2 checkpoint whose EMA
+    weights (the evaluated ones, which training never reads) are NaN: steps 3 and 4 train, the evaluation of step 4
+    stops on non-finite actions, and the run's checkpoint.pt is then that of step 4, which eval.json lacks (a resumed
+    run evaluates that step first: the test above)."""
+    script = "dit1dlnet_pusht"
+    flags = ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "4", "--eval-every", "2"]
+    proc = run_inline(script, flags + ["--total-steps", "2"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    run_dir = only_run_dir(tmp_path)
+    good = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    poisoned = dict(good, ema={k: torch.full_like(v, float("nan")) if v.is_floating_point() else v
+                               for k, v in good["ema"].items()})
+    torch.save(poisoned, tmp_path / "nan_ema.pt")
+    proc = run_inline(script, flags + ["--resume", tmp_path / "nan_ema.pt"], cwd=tmp_path)
+    assert_clean_error(proc, "non-finite actions", "at step 4",
+                       f"its checkpoint of step 4 is kept in {Path('runs', run_dir.name, 'checkpoint.pt')}")
+    stopped = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert stopped["step"] == 4 and all(torch.isfinite(v).all() for v in stopped["model"].values())
+    assert [e["step"] for e in json.loads((run_dir / "eval.json").read_text())["evaluations"]] == [2]
 
 
 def folder_snapshot(folder: Path) -> dict:
@@ -319,16 +400,41 @@ def test_resume_on_different_data_stops_before_writing_anything(script, pusht_za
     assert len(list((tmp_path / "runs").iterdir())) == 1
 
 
-def test_eval_only_with_another_scripts_checkpoint_is_one_line(pusht_zarr, tmp_path):
+def test_evaluate_checkpoint_refuses_what_it_cannot_evaluate_in_one_line(pusht_zarr, tmp_path):
+    """benchmarks/evaluate_checkpoint.py: a missing file, a file that is no checkpoint, a checkpoint of no script of
+    this repository (or of another script than it names), an architecture flag and a bad evaluation flag each end
+    in one error line, exit 2, before any run folder is made. Resuming another script's checkpoint is refused too."""
     proc = run_inline("diffusion_policy_unet", ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "1"],
                       cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    ckpt = only_run_dir(tmp_path) / "checkpoint.pt"
+    run_dir = only_run_dir(tmp_path)
+    ckpt = run_dir / "checkpoint.pt"
+    saved = torch.load(ckpt, weights_only=False)
+    torch.save({**saved, "script": "train.py"}, tmp_path / "foreign.pt")
+    torch.save({"weights": saved["ema"]}, tmp_path / "weights_only.pt")
+    torch.save({**saved, "script": "dit1dlnet_pusht.py"}, tmp_path / "relabelled.pt")  # the UNet's, named DiT's
+    work = tmp_path / "work"
+    work.mkdir()
+    for args, fragments in (
+            ([tmp_path / "missing.pt"], ["missing.pt does not exist"]),
+            ([run_dir / "eval.json"], ["eval.json is not a readable checkpoint"]),
+            ([tmp_path / "foreign.pt"], ["foreign.pt was not written by a script of this repository",
+                                         "diffusion_policy_unet.py"]),
+            ([tmp_path / "weights_only.pt"], ["weights_only.pt was not written by a script of this repository"]),
+            ([tmp_path / "relabelled.pt"], ["relabelled.pt", "with the script that trained it"]),
+            ([ckpt, "--down-dims", "32", "64", "128"], ["--down-dims: fixed by the checkpoint", "drop them"]),
+            ([ckpt, "--horizon", "8", "--eval-episodes", "1"], ["--horizon: fixed by the checkpoint"]),
+            ([ckpt, "--num-envs", "0"], ["--num-envs must be >= 1"])):
+        proc = evaluate_checkpoint(args, cwd=work)
+        assert proc.returncode == 2
+        assert_clean_error(proc, *fragments)
+    assert not (work / "runs").exists()
+    proc = evaluate_checkpoint([], cwd=work)  # no checkpoint: the usage
+    assert proc.returncode == 2 and "evaluate_checkpoint.py runs/<run>/checkpoint.pt" in proc.stderr
     for script in ("dit1dlnet_pusht", "diffusion_bc"):
-        proc = run_inline(script, ["--eval-only", "--checkpoint", ckpt], cwd=tmp_path, tiny=False)
-        assert_clean_error(proc, "written by diffusion_policy_unet.py", f"not {script}.py")
         proc = run_inline(script, ["--dataset-path", pusht_zarr, "--resume", ckpt], cwd=tmp_path)
-        assert_clean_error(proc, "written by diffusion_policy_unet.py")
+        assert_clean_error(proc, "written by diffusion_policy_unet.py", f"not {script}.py")
+    assert len(list((tmp_path / "runs").iterdir())) == 1
 
 
 def test_a_checkpoint_saved_on_another_device_type_stops_the_resume_in_one_line(pusht_zarr, tmp_path):
@@ -380,3 +486,33 @@ def test_ema_and_learning_rate_schedule_step_by_step(script, pusht_runs):
         for n in range(2, 5):
             expected = decay[n] * expected + (1 - decay[n]) * ckpts[n]["model"][name]
             torch.testing.assert_close(ckpts[n]["ema"][name], expected, rtol=1e-5, atol=1e-7)
+
+
+def test_amp_bf16_and_compile_run_on_a_cpu(small_zarr, tmp_path):
+    """--amp bf16 and --compile (aot_eager: no C compiler needed) train the same tiny DiT1dLnet as a plain fp32 run:
+    bf16 autocast changes the arithmetic (so it is on) but lands near the fp32 weights; compiling changes how, not
+    what, is computed. d/8 = 8 channels in 4 GroupNorm groups (no bias alone in its group, where its gradient would
+    be exactly zero), and lr 1e-2 without warm-up, so 4 Adam steps move the weights by up to about 0.04."""
+    flags = ["--dataset-path", small_zarr, "--eval-episodes", "1", "--num-envs", "1", "--max-episode-steps", "8",
+             "--d-model", "64", "--learning-rate", "1e-2", "--lr-warmup-steps", "0", "--save-model", "--seed", "3"]
+    results = {}
+    for name, extra in (("fp32", []), ("bf16", ["--amp", "bf16"]),
+                        ("compiled", ["--compile", "--compile-backend", "aot_eager"])):
+        home = tmp_path / name
+        home.mkdir()
+        proc = run_inline("dit1dlnet_pusht", flags + extra, cwd=home)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        results[name] = torch.load(only_run_dir(home) / "checkpoint.pt", weights_only=False)
+    assert results["bf16"]["args"]["amp"] == "bf16" and results["compiled"]["args"]["compile"] is True
+
+    def max_difference(a: dict, b: dict) -> float:
+        return max((a[k] - b[k]).abs().max().item() for k in a)
+
+    fp32 = results["fp32"]
+    initial = load_script("dit1dlnet_pusht")
+    args = initial.Args(**{k: v for k, v in fp32["args"].items() if k != "run_name"})
+    torch.manual_seed(args.seed)
+    assert max_difference(fp32["model"], initial.build_model(args, 20, 2).state_dict()) > 0.02  # the weights moved
+    difference = max_difference(fp32["model"], results["bf16"]["model"])
+    assert 1e-5 < difference < 0.05, difference
+    assert max_difference(fp32["model"], results["compiled"]["model"]) < 1e-4
