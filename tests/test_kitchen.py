@@ -612,7 +612,11 @@ def test_train_save_resume_matches_uninterrupted_run_and_the_checkpoint_evaluate
     assert_clean_error(proc, f"--action-space {ACTION_SPACE[script]} (you passed {other})")
     # benchmarks/evaluate_checkpoint.py needs no dataset: the env comes from the checkpoint's env_args, every other
     # setting from its args (1 episode of 10 steps, the tiny network); one script also records its video (the same
-    # code in all three; MuJoCo's software renderer takes seconds a frame)
+    # code in all three; MuJoCo's software renderer takes seconds a frame). Not for the UNet, whose evaluate is
+    # DiT1dLnet's text (test_twins.py) and whose checkpoints go through the tool in test_runs.py: the CI's time is
+    # better spent elsewhere
+    if script == "diffusion_policy_unet_kitchen":
+        return
     shutil.rmtree(data_copy)
     elsewhere = tmp_path / "no_data"
     elsewhere.mkdir()

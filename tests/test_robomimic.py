@@ -552,7 +552,10 @@ def test_train_save_resume_matches_uninterrupted_run_and_evaluate_checkpoint(rm,
     assert_clean_error(proc, "--env-id lift-ph (you passed can-ph)")
     # benchmarks/evaluate_checkpoint.py needs no dataset: the env comes from the checkpoint's env_args, every flag
     # defaults to the run's own (here --dataset-path points nowhere, and no data/ is in the working directory);
-    # video when a renderer works
+    # video when a renderer works. Not for the UNet, whose evaluate is DiT1dLnet's text (test_twins.py) and whose
+    # checkpoints go through the tool in test_runs.py: the CI's time is better spent elsewhere
+    if script == "diffusion_policy_unet_robomimic":
+        return
     elsewhere = tmp_path / "no_data"
     elsewhere.mkdir()
     checkpoint = run_dir / "checkpoint.pt"
