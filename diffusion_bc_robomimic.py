@@ -367,7 +367,7 @@ REPLY_TIMEOUT_S = 300
 def vector_call(envs, method: str, *args, **kwargs):
     """envs.reset(...) or envs.step(...) of a gymnasium AsyncVectorEnv, with a deadline. A worker process that
     died (each holds a simulator: the out-of-memory killer may pick one) or hangs ends the evaluation with one
-    line; the run's checkpoint of this step was written before the evaluation, so --resume evaluates it again."""
+    line; with --save-model the checkpoint of this step was written before the evaluation: --resume evaluates it."""
     try:
         getattr(envs, f"{method}_async")(*args, **kwargs)
         return getattr(envs, f"{method}_wait")(timeout=REPLY_TIMEOUT_S)

@@ -16,6 +16,7 @@ import robosuite
 from scipy.spatial.transform import Rotation
 
 from conftest import REPO, assert_clean_error, load_script, run_inline
+from test_robomimic import reset_to_demo
 
 TOOL = REPO / "scripts" / "convert_robomimic_to_absolute.py"
 
@@ -59,20 +60,6 @@ def delta_only_copy(src: Path, dst: Path, damage=None) -> Path:
         if damage is not None:
             damage(f)
     return dst
-
-
-def reset_to_demo(env, model_file: str, state: np.ndarray):
-    """Put a robosuite env in a recorded state exactly: its model, the sim state, and the OSC nullspace target (the
-    joints at reset, not part of the sim state; without it replays drift by about 1e-2). As in test_robomimic.py."""
-    env.reset()
-    env.reset_from_xml_string(model_file)
-    env.sim.reset()
-    env.sim.set_state_from_flattened(state)
-    env.sim.forward()
-    for robot in env.robots:
-        for arm in robot.arms:
-            controller = robot.part_controllers[arm]
-            controller.update_initial_joints(env.sim.data.qpos[controller.qpos_index])
 
 
 def test_conversion_matches_robosuites_delta_controller(tool):
