@@ -27,6 +27,7 @@ import os
 import random
 import re
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -138,9 +139,15 @@ class Args:
     amp: Literal["none", "bf16"] = "none"
     """mixed precision for the network in training: bf16 autocast (the DDPM schedule and the loss stay float32)"""
     compile: bool = False
-    """train through torch.compile(network) (evaluation runs the EMA network uncompiled)"""
+    """torch.compile the network in training and the whole K-step sampler in evaluation (static shapes; CUDA graphs
+    on a GPU)"""
     compile_backend: str = "inductor"
     """torch.compile's backend: inductor (generated kernels; minutes to compile on a CPU) or aot_eager (no codegen)"""
+    tf32: bool = True
+    """on a GPU, let float32 matmuls and convolutions use TF32 (`--no-tf32`: full float32); recorded in eval.json"""
+    checkpoint_every: int = 0
+    """with --save-model, also write the checkpoint every this many steps (0: only before each evaluation); a run
+    stopped by SIGTERM or SIGUSR1 always writes one"""
 
 
 # Architecture flags: a checkpoint can only be resumed or evaluated by a network built from the same values.
@@ -722,6 +729,7 @@ class DDPM:
         self.coef_x0 = as_f32(betas * alpha_bars_prev.sqrt() / (1 - alpha_bars))
         self.coef_xk = as_f32((1 - alpha_bars_prev) * alphas.sqrt() / (1 - alpha_bars))
         self.variance = as_f32((betas * (1 - alpha_bars_prev) / (1 - alpha_bars)).clamp_min(1e-20))
+        self.std = self.variance.sqrt() * (torch.arange(num_steps, device=device) > 0)  # no noise at the last step
 
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Eq. (2): x_k = sqrt(alpha_bar_k) x_0 + sqrt(1 - alpha_bar_k) eps."""
@@ -733,22 +741,30 @@ class DDPM:
         uniformly from 0 .. K-1 (the caller draws both). The loss is float32 also when the network runs in bf16."""
         return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs).float(), noise)
 
-    def step(self, eps: torch.Tensor, k: int, x_k: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """One ancestral step x_k -> x_{k-1}: eq. (7)'s x0 estimate, clipped to [-1, 1], then the posterior mean
-        plus sqrt(variance) noise (no noise at the last step, k = 0)."""
+    def step(self, eps: torch.Tensor, k, x_k: torch.Tensor, noise: Optional[torch.Tensor]) -> torch.Tensor:
+        """One ancestral step x_k -> x_{k-1} (k an int or a (1,) tensor): eq. (7)'s x0 estimate, clipped to [-1, 1],
+        then the posterior mean plus sqrt(variance) noise (no noise at the last step, k = 0)."""
         x0 = ((x_k - (1 - self.alpha_bars[k]).sqrt() * eps) / self.alpha_bars[k].sqrt()).clamp(-1, 1)
         mean = self.coef_x0[k] * x0 + self.coef_xk[k] * x_k
-        return mean + self.variance[k].sqrt() * noise if k > 0 else mean
+        return mean if noise is None else mean + self.std[k] * noise  # std is 0 at k = 0
+
+    def denoise_step(self, model, x: torch.Tensor, k: torch.Tensor, obs: torch.Tensor,
+                     noise: torch.Tensor) -> torch.Tensor:
+        """One step of the sampler through the network, x_k -> x_{k-1}. k is a (1,) tensor rather than an int, so that
+        one compiled graph (--compile) serves every step."""
+        return self.step(model(x, k.expand(x.shape[0]), obs), k, x, noise)
 
     @torch.no_grad()
-    def sample(self, model, obs: torch.Tensor, horizon: int, action_dim: int, generator) -> torch.Tensor:
-        """Draw normalized action chunks (B, H, Da) for observations (B, To, Do), through every step K-1 .. 0."""
+    def sample(self, model, obs: torch.Tensor, horizon: int, action_dim: int, generator,
+               denoise_step=None) -> torch.Tensor:
+        """Draw normalized action chunks (B, H, Da) for observations (B, To, Do), through every step K-1 .. 0, each by
+        `denoise_step` (self.denoise_step, or its torch.compile'd twin under --compile)."""
         shape = (obs.shape[0], horizon, action_dim)
+        denoise_step = denoise_step or self.denoise_step
         x = torch.randn(shape, generator=generator, device=obs.device)
         for k in reversed(range(self.num_steps)):
-            ks = torch.full((shape[0],), k, device=obs.device, dtype=torch.long)
             noise = torch.randn(shape, generator=generator, device=obs.device)
-            x = self.step(model(x, ks, obs), k, x, noise)
+            x = denoise_step(model, x, torch.full((1,), k, device=obs.device), obs, noise)
         return x
 
 
@@ -777,6 +793,8 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
     """
     model.eval()
     generator = torch.Generator(device=device).manual_seed(args.eval_seed)  # eval never touches the training RNG
+    # --compile: one graph of static shapes for a denoising step (CUDA graphs on a GPU)
+    denoise_step = compiled(diffusion.denoise_step, args, device) if args.compile else None
     num_envs = min(args.num_envs, args.eval_episodes)
     seeds = [args.eval_seed + i for i in range(args.eval_episodes)]
     max_steps = max_episode_steps_of(args)
@@ -789,7 +807,7 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
             RobosuiteEnv(env_args, obs_keys_of(args), obs_dim, env_action_dim, "rgb_array" if render else None),
             max_steps)) for i in range(num_envs)],
         context="forkserver", autoreset_mode=gym.vector.AutoresetMode.DISABLED)  # forkserver: not a fork of torch
-    bar = tqdm(total=args.eval_episodes, desc=desc, leave=False)
+    bar = tqdm(total=args.eval_episodes, desc=desc, leave=False, mininterval=PROGRESS_INTERVAL)
     for first in range(0, args.eval_episodes, num_envs):
         round_seeds = seeds[first:first + num_envs]
         n = len(round_seeds)
@@ -806,11 +824,14 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
         history = np.repeat(state[:n, None], args.obs_steps, axis=1)  # (n, To, Do)
         t = 0
         while t < max_steps and not done.all():
-            live = np.flatnonzero(~done)  # only the unfinished episodes are planned
+            live = np.flatnonzero(~done)  # the unfinished episodes: only their actions are executed
             start = time.perf_counter()
-            obs_t = normalizer["obs"].normalize(torch.as_tensor(history[live], device=device))
-            chunk = diffusion.sample(model, obs_t, args.horizon, action_dim, generator)
-            chunk = normalizer["action"].unnormalize(chunk).cpu().numpy()  # (L, H, Da)
+            # Every env is planned, an ended episode on its last observations, so that the batch keeps one shape
+            # through the evaluation (a compiled sampler never recompiles).
+            padded = np.concatenate([history, np.repeat(history[-1:], num_envs - n, axis=0)])  # (N, To, Do)
+            obs_t = normalizer["obs"].normalize(torch.as_tensor(padded, device=device))
+            chunk = diffusion.sample(model, obs_t, args.horizon, action_dim, generator, denoise_step=denoise_step)
+            chunk = normalizer["action"].unnormalize(chunk).cpu().numpy()[live]  # (L, H, Da)
             if not np.isfinite(chunk).all():
                 raise UserError("the policy produced non-finite actions; the weights have diverged: lower "
                                 "--learning-rate")
@@ -853,12 +874,12 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
     single_ms = []
     for _ in range(5):
         start = time.perf_counter()
-        diffusion.sample(model, single, args.horizon, action_dim, generator).cpu()
+        diffusion.sample(model, single, args.horizon, action_dim, generator, denoise_step=denoise_step).cpu()
         single_ms.append((time.perf_counter() - start) * 1000)
     model.train()
     return {"seeds": seeds, "scores": scores, "successes": successes, "errors": errors, "final_obs": final_obs,
             "score": float(np.mean(scores)), "success_rate": float(np.mean(successes)),
-            "inference_ms_batch": float(np.median(chunk_ms)),
+            "compiled_sampling": args.compile, "inference_ms_batch": float(np.median(chunk_ms)),
             "inference_ms_batch1": float(np.median(single_ms[1:]))}
 
 
@@ -876,6 +897,11 @@ def log_evaluation(writer, result: dict, step: int):
 
 
 # --------------------------------------------------------------------------------- infrastructure: errors, checkpoints
+PROGRESS_INTERVAL = 0.1 if sys.stderr.isatty() else 60  # seconds between progress bar updates: a job log gets
+# one line a minute
+EXIT_PREEMPTED = 75  # EX_TEMPFAIL: stopped by a signal after writing the checkpoint; paper_grid.py --exec requeues it
+
+
 class UserError(Exception):
     """A problem with the user's input: reported as one line, without a traceback."""
 
@@ -888,6 +914,8 @@ def fail(message: str):
 def check_args(args: Args):
     """Reject flag combinations that cannot work, before any work starts."""
     problems = [
+        (args.checkpoint_every < 0, "--checkpoint-every must be 0 (only before each evaluation) or more"),
+        (args.checkpoint_every > 0 and not args.save_model, "--checkpoint-every writes checkpoints: add --save-model"),
         (args.env_id not in ENV_IDS,
          f"--env-id {args.env_id} is not supported by this file; use one of {', '.join(ENV_IDS)}"),
         (args.obs_keys is not None and len(args.obs_keys) == 0,
@@ -916,6 +944,20 @@ def check_args(args: Args):
     for bad, message in problems:
         if bad:
             raise UserError(message)
+
+
+def describe_device(device, args) -> str:
+    """The device a run trains on, as its first line names it."""
+    if device.type == "cuda":
+        return f"cuda:{torch.cuda.current_device()} ({torch.cuda.get_device_name()})"
+    return "cpu (--cuda is on, but torch sees no usable GPU: training falls back to the CPU)" if args.cuda else "cpu"
+
+
+def compiled(fn, args, device):
+    """torch.compile for --compile, with static shapes; on a GPU with CUDA graphs (mode "reduce-overhead"), which
+    replay a step's hundreds of small kernels with one launch."""
+    mode = "reduce-overhead" if device.type == "cuda" and args.compile_backend == "inductor" else None
+    return torch.compile(fn, backend=args.compile_backend, mode=mode, dynamic=False)
 
 
 def check_run_args(args):
@@ -974,6 +1016,9 @@ def check_resumable(args: Args, ckpt: dict, path: str):
 # ------------------------------------------------------------------------------------------------------------- main
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    stop = []  # SIGTERM or SIGUSR1 (a cluster's notice of preemption): checkpoint after the next step, then exit
+    for signum in (signal.SIGTERM, signal.SIGUSR1):
+        signal.signal(signum, lambda received, frame: stop.append(signal.Signals(received).name))
     try:
         check_args(args)
         check_run_args(args)
@@ -991,6 +1036,9 @@ if __name__ == "__main__":
     if args.num_threads > 0:
         torch.set_num_threads(args.num_threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32  # one policy for both
+    run_info = {"device": describe_device(device, args), "tf32": args.tf32, "amp": args.amp, "compile": args.compile}
+    print(f"device: {run_info['device']}")
 
     # Data: the whole low-dim dataset lives on the device, normalized; batches are gathered by window index.
     episodes = select_episodes(data["episode_ends"], args.max_train_episodes, args.seed)
@@ -1039,7 +1087,8 @@ if __name__ == "__main__":
     writer.add_scalar("charts/num_parameters", n_params, 0)
 
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, betas=(0.95, 0.999),
-                                  weight_decay=args.weight_decay)
+                                  weight_decay=args.weight_decay,
+                                  fused=True if device.type == "cuda" else None)  # one kernel per step on a GPU
 
     def lr_lambda(step):  # diffusers' "cosine" schedule, as Diffusion Policy trains: after `step` optimizer steps
         if step < args.lr_warmup_steps:  # linear warm-up from 0 (the very first step has learning rate 0)
@@ -1068,12 +1117,14 @@ if __name__ == "__main__":
             "no checkpoint was saved" + ("" if args.save_model else "; --save-model keeps one"))
 
     model.train()
-    train_model = torch.compile(model, backend=args.compile_backend) if args.compile else model  # what the loss runs
+    train_model = compiled(model, args, device) if args.compile else model  # what the loss runs
+    ema_params, model_params = list(ema.parameters()), list(model.parameters())
     # A checkpoint is written just before its evaluation (which changes no training state), so a run stopped during
     # an evaluation resumes at that step and evaluates it first.
-    evaluate_now = ckpt is not None and all(e["step"] != step for e in history)
-    segment_start, segment_step = time.time(), step  # steps/s is measured between evaluations
-    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True)
+    evaluate_now = ckpt is not None and (step % args.eval_every == 0 or step == args.total_steps) and \
+        all(e["step"] != step for e in history)
+    segment_start, segment_step = time.time(), step  # steps/s is measured between evaluations and checkpoints
+    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True, mininterval=PROGRESS_INTERVAL)
     while step < args.total_steps or evaluate_now:
         # 4. The evaluation of the EMA weights, when step 3 below has asked for one.
         if evaluate_now:
@@ -1087,7 +1138,8 @@ if __name__ == "__main__":
             result.update(step=step, train_seconds=round(train_seconds, 3),
                           eval_seconds=round(time.time() - eval_start, 3))
             history.append(result)
-            write_json(eval_path, {"dataset": dataset, "evaluations": history, "summary": summarize(history)})
+            write_json(eval_path, {"dataset": dataset, "run": run_info, "evaluations": history,
+                                   "summary": summarize(history)})
             log_evaluation(writer, result, step)
             writer.add_scalar("perf/inference_ms_per_chunk_batch1", result["inference_ms_batch1"], step)
             writer.add_scalar(f"perf/inference_ms_per_chunk_batch{min(args.num_envs, args.eval_episodes)}",
@@ -1104,32 +1156,37 @@ if __name__ == "__main__":
         # 2. The denoising loss, and its gradient step.
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.amp == "bf16"):
             loss = diffusion.loss(train_model, actions, obs, noise, k)
-        if not torch.isfinite(loss):
-            bar.close()
-            fail(f"the loss became {loss.item()} at step {step + 1}; lower --learning-rate or check the data ({kept})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         lr_scheduler.step()
         step += 1
         bar.update(1)
-        # 3. The EMA of the weights, which is what gets evaluated; at evaluation steps, the checkpoint.
+        # 3. The EMA of the weights, which is what gets evaluated.
         decay = min(args.ema_max_decay, 1 - max(step - 1, 1) ** -args.ema_power)  # 0 at steps 1, 2: a plain copy
         with torch.no_grad():
-            for p_ema, p in zip(ema.parameters(), model.parameters()):
-                p_ema.lerp_(p, 1 - decay)
+            torch._foreach_lerp_(ema_params, model_params, 1 - decay)  # as torch.optim.swa_utils does
             for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. BatchNorm statistics: copied, not averaged
                 b_ema.copy_(b)
-        if step % args.log_every == 0 or step == args.total_steps:
+        evaluate_now = step % args.eval_every == 0 or step == args.total_steps
+        save_now = bool(stop) or args.save_model and (
+            evaluate_now or args.checkpoint_every > 0 and step % args.checkpoint_every == 0)
+        log_now = step % args.log_every == 0 or step == args.total_steps
+        if log_now or save_now:  # reading the loss waits for the GPU: only here, and never a bad one into a checkpoint
+            loss_value = loss.item()
+            if not math.isfinite(loss_value):
+                bar.close()
+                fail(f"the loss became {loss_value} by step {step}; lower --learning-rate or check the data ({kept})")
+        if log_now:
             sps = (step - segment_step) / (time.time() - segment_start)
-            writer.add_scalar("losses/loss", loss.item(), step)
+            writer.add_scalar("losses/loss", loss_value, step)
             writer.add_scalar("charts/learning_rate", lr_scheduler.get_last_lr()[0], step)
             writer.add_scalar("charts/SPS", sps, step)
-            bar.set_postfix(loss=f"{loss.item():.4f}", sps=f"{sps:.1f}")
-        evaluate_now = step % args.eval_every == 0 or step == args.total_steps
-        if evaluate_now:
+            bar.set_postfix(loss=f"{loss_value:.4f}", sps=f"{sps:.1f}", refresh=False)
+        if evaluate_now or save_now:
             train_seconds += time.time() - segment_start
-        if evaluate_now and args.save_model:
+        # 5. The checkpoint: before each evaluation (--save-model), every --checkpoint-every steps, and on a signal.
+        if save_now:
             path = os.path.join(run_dir, "checkpoint.pt")
             save_checkpoint(path, {
                 "model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
@@ -1141,8 +1198,13 @@ if __name__ == "__main__":
                 "env_args": env_args, "num_parameters": n_params, "train_seconds": train_seconds,
                 "dataset": dataset})
             kept = f"its checkpoint of step {step} is kept in {path}; --resume it to go on from there"
-            if args.keep_checkpoints:
+            if args.keep_checkpoints and evaluate_now:
                 shutil.copyfile(path, os.path.join(run_dir, f"checkpoint_{step}.pt"))
+            segment_start, segment_step = time.time(), step  # the save is not training time
+        if stop:  # the checkpoint holds this step; paper_grid.py --exec requeues the run, which resumes from it
+            bar.close()
+            print(f"stopped by {stop[0]} at step {step}: {kept}")
+            raise SystemExit(EXIT_PREEMPTED)
     bar.close()
     summary = summarize(history)  # eval.json already holds it: the last step is always evaluated
     writer.close()

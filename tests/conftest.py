@@ -2,6 +2,7 @@
 two generated robomimic Lift demos."""
 import importlib.util
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -98,7 +99,9 @@ def run_inline(name: str, args: list, cwd, tiny: bool = True, script_dir=REPO,
     argv = [str(path), *((TINY + NET_TINY[name]) if tiny else []), *map(str, args)]
     out, err = io.StringIO(), io.StringIO()
     saved = (sys.argv, os.getcwd(), random.getstate(), np.random.get_state(), torch.get_rng_state(),
-             torch.get_num_threads(), torch.backends.cudnn.deterministic, dict(os.environ))
+             torch.get_num_threads(), torch.backends.cudnn.deterministic, dict(os.environ),
+             {signum: signal.getsignal(signum) for signum in (signal.SIGTERM, signal.SIGUSR1)},
+             (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32))
     code = 0
     try:
         tensorboard.SummaryWriter = SummaryWriter  # what the script imports
@@ -128,6 +131,9 @@ def run_inline(name: str, args: list, cwd, tiny: bool = True, script_dir=REPO,
         torch.backends.cudnn.deterministic = saved[6]
         os.environ.clear()
         os.environ.update(saved[7])
+        for signum, handler in saved[8].items():  # the script's SIGTERM/SIGUSR1 handlers
+            signal.signal(signum, handler)
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved[9]
     return subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
 
 

@@ -303,15 +303,15 @@ class ReplaySampler:
         self.targets, self.planned, self.obs_steps, self.action_steps = targets, planned, obs_steps, action_steps
         self.rollout_steps, self.inputs = rollout_steps, []
 
-    def sample(self, model, obs, horizon, action_dim, generator):
+    def sample(self, model, obs, horizon, action_dim, generator, denoise_step=None):
         t = len(self.inputs) * self.action_steps  # env steps taken before this chunk
         self.inputs.append(obs.numpy().copy())
         chunk = torch.zeros(len(obs), horizon, action_dim, dtype=torch.float64)
         if t < self.rollout_steps:  # not one of the batch-1 latency calls after the rollout
-            for row, i in enumerate(self.planned(t)):
+            for i in self.planned(t):  # row i is env i: every env is planned, the ended ones' plans are not executed
                 for j in range(self.action_steps):
                     target = self.targets[i][min(t + j + 1, len(self.targets[i]) - 1)]
-                    chunk[row, self.obs_steps - 1 + j] = torch.from_numpy(target)
+                    chunk[i, self.obs_steps - 1 + j] = torch.from_numpy(target)
         return chunk
 
 
@@ -321,8 +321,8 @@ def test_evaluate_replays_the_expert_on_the_real_env_and_an_error_keeps_the_task
     env_args), with the recorded episodes' seeds and a sampler that plans their joint targets: the seeded resets
     give the recorded first observations, the replayed targets complete the light switch again, with the recorded
     final observation. A simulator error injected in the shorter episode after its last recorded step ends it with
-    the task it had and its last good observation, logged by its seed; it is no longer planned, while the other
-    episode runs to the step limit. (The video path is covered by the run test: MuJoCo's software renderer takes
+    the task it had and its last good observation, logged by its seed; its env is still planned (the batch keeps
+    its shape) but no longer stepped, while the other episode runs to the step limit. (The video path is covered by the run test: MuJoCo's software renderer takes
     seconds a frame.)"""
     import gymnasium as gym
     import mujoco
@@ -357,7 +357,7 @@ def test_evaluate_replays_the_expert_on_the_real_env_and_an_error_keeps_the_task
     result = kit.evaluate(torch.nn.Identity(), identity, sampler, env_args, args, torch.device("cpu"))
     np.testing.assert_allclose(sampler.inputs[0], np.stack([np.stack([e["obs"][0]] * 2) for e in eps]), atol=1e-6)
     rounds = range(0, lengths[long], 8)
-    assert [len(x) for x in sampler.inputs] == [len(planned(t)) for t in rounds] + [1] * 5
+    assert [len(x) for x in sampler.inputs] == [2] * len(rounds) + [1] * 5  # every env, each round
     assert [len(planned(t)) for t in rounds][-1] == 1  # the failed episode left the plan before the end
     assert result["seeds"] == seeds and result["tasks"] == [["light switch"], ["light switch"]]
     assert result["errors"] == {str(fail_seed): "FatalError: injected: the simulation is unstable"}

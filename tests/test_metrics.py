@@ -34,7 +34,7 @@ class RecordingSampler:
     def __init__(self, fill=None):
         self.histories, self.fill = [], fill
 
-    def sample(self, model, obs, horizon, action_dim, generator, *extra):
+    def sample(self, model, obs, horizon, action_dim, generator, *extra, **options):
         self.histories.append(obs.clone())
         chunk = torch.zeros(obs.shape[0], horizon, action_dim)
         if self.fill is not None:
@@ -121,19 +121,27 @@ def expected_plans(steps: int, action_steps: int) -> list:
     return [(max(t - 1, 0), t) for t in range(0, steps, action_steps)]
 
 
-def plans_by_episode(sampler, episode_and_step) -> dict:
+def plans_by_episode(sampler, episode_and_step, steps: dict) -> dict:
     """{episode: [(step, step) of each plan's two observations]}, from the histories the sampler was given, without
     the five batch-1 samples that time one chunk after the rollout (inference_ms_batch1); `episode_and_step` reads
-    (episode, step) off an observation."""
+    (episode, step) off an observation, and `steps` holds the steps each episode's simulator took. Every batch
+    holds every env of the vector env, so that its shape never changes: an ended episode's env is planned on its
+    last observation, and not executed. Those rows are no plans: a live episode's plan at step t sees steps
+    (t - 1, t) (or (0, 0) at the start) with t below the steps it took, an ended one's (T, T) with T its last step
+    (or a failed reset's observation, before any step)."""
     plans = sampler.histories[:-5]
     for probe in sampler.histories[-5:]:  # the first env's last history, once per timed sample
         assert probe.shape[0] == 1, probe.shape
+    assert len({batch.shape[0] for batch in plans}) == 1, [b.shape for b in plans]  # one batch shape throughout
     by_episode = {}
     for batch in plans:
+        seen = set()  # the envs beyond a short last round's episodes are planned on a copy of its last episode's row
         for history in batch.numpy():
             (episode, first), (same, second) = (episode_and_step(obs) for obs in history)
             assert same == episode, history
-            by_episode.setdefault(episode, []).append((first, second))
+            if 0 <= second < steps.get(episode, 0) and not first == second > 0 and episode not in seen:
+                by_episode.setdefault(episode, []).append((first, second))
+            seen.add(episode)
     return by_episode
 
 
@@ -165,12 +173,13 @@ def robomimic_evaluation(name: str, monkeypatch, log_dir, **errors) -> tuple:
     result = script.evaluate(torch.nn.Linear(1, 1), identity_normalizer(script, 4, len(ROBOMIMIC_FILL[controller])),
                              sampler, env_args, args, torch.device("cpu"))
     assert result["seeds"] == [100_000, 100_001, 100_002]
-    plans = plans_by_episode(sampler, lambda obs: (int(obs[1]), int(obs[0]) - 20))
     logs = read_logs(log_dir, 100_000)
     for log in logs.values():
         assert log["controller"] == controller
         np.testing.assert_allclose(log["action"], ROBOMIMIC_ENV_ACTION[controller], atol=1e-6)
-    return result, plans, {i: log["steps"] for i, log in logs.items()}, args.action_steps, sampler
+    steps = {i: log["steps"] for i, log in logs.items()}
+    plans = plans_by_episode(sampler, lambda obs: (int(obs[1]), int(obs[0]) - 20), steps)
+    return result, plans, steps, args.action_steps, sampler
 
 
 @pytest.mark.parametrize("name", ROBOMIMIC)
@@ -233,8 +242,8 @@ def kitchen_evaluation(name: str, monkeypatch, log_dir, **errors) -> tuple:
     result = script.evaluate(torch.nn.Linear(1, 1), identity_normalizer(script, 59, 9), sampler, env_args, args,
                              torch.device("cpu"))
     assert result["seeds"] == [100_000, 100_001, 100_002]
-    plans = plans_by_episode(sampler, lambda obs: (int(obs[0]) // 100, int(obs[0]) % 100))
     steps = {i: log["steps"] for i, log in read_logs(log_dir, 100_000).items()}
+    plans = plans_by_episode(sampler, lambda obs: (int(obs[0]) // 100, int(obs[0]) % 100), steps)
     return result, plans, steps, args.action_steps, sampler
 
 

@@ -164,6 +164,55 @@ def test_reverse_step_matches_ddpm_posterior(pusht):
     torch.testing.assert_close(ddpm.step(eps, 0, x_0, torch.randn(2, 16, 2)), x0_hat)
 
 
+SAMPLERS = {"dit1dlnet_pusht": {"d_model": 32, "n_heads": 4, "n_dit_blocks": 1, "n_res_blocks": 1, "n_groups": 4},
+            "diffusion_policy_unet": {"down_dims": (16, 32, 64), "step_embed_dim": 32, "obs_embed_dim": 32,
+                                      "n_groups": 4},
+            "diffusion_bc": {"embed_dim": 16, "hidden_dim": 32, "diffusion_steps": 5, "extra_sample_steps": 2}}
+
+
+@pytest.mark.parametrize("name", SAMPLERS)
+def test_sampler_draws_as_the_plain_ddpm_loop_and_compiled_agrees_without_recompiling(name):
+    """DDPM.sample equals, bit for bit, the textbook loop written here (x_K, then one draw per step from the same
+    generator, the network called with (B,) steps, no noise at k = 0, then DiffusionBC's extra passes), so the
+    evaluation's noise draws are those of the loop. Under --compile each denoising step is one graph for every k
+    (k is a (1,) tensor): torch.compile(fullgraph=True) of DDPM.denoise_step gives the same chunks within float
+    noise, and a second chunk compiles nothing new (dynamo's error_on_recompile)."""
+    script = load_script(name)
+    args = script.Args(**SAMPLERS[name])
+    torch.manual_seed(0)
+    net = script.build_model(args, 20, 2).eval()
+    ddpm = script.DDPM(args.diffusion_steps, "cpu")
+    extra = {"extra_steps": args.extra_sample_steps} if name == "diffusion_bc" else {}
+    obs = torch.randn(3, args.obs_steps, 20)
+    sampled = ddpm.sample(net, obs, args.horizon, 2, torch.Generator().manual_seed(7), **extra)
+
+    generator = torch.Generator().manual_seed(7)
+    shape = (3, args.horizon, 2)
+    with torch.no_grad():
+        x = torch.randn(shape, generator=generator)
+        for k in reversed(range(args.diffusion_steps)):
+            z = torch.randn(shape, generator=generator)
+            eps = net(x, torch.full((3,), k), obs)
+            ab = ddpm.alpha_bars[k]
+            x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
+            x = ddpm.coef_x0[k] * x0 + ddpm.coef_xk[k] * x  # the posterior mean (its coefficients: test above)
+            if k > 0:
+                x = x + ddpm.variance[k].sqrt() * z
+        for _ in range(extra.get("extra_steps", 0)):
+            eps = net(x, torch.zeros(3, dtype=torch.long), obs)
+            x = ((x - (1 - ddpm.alpha_bars[0]).sqrt() * eps) / ddpm.alpha_bars[0].sqrt()).clamp(-1, 1)
+    assert torch.equal(sampled, x)
+
+    torch._dynamo.reset()
+    step = torch.compile(ddpm.denoise_step, backend="aot_eager", dynamic=False, fullgraph=True)
+    compiled = ddpm.sample(net, obs, args.horizon, 2, torch.Generator().manual_seed(7), denoise_step=step, **extra)
+    torch.testing.assert_close(compiled, sampled, atol=1e-5, rtol=1e-5)
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        again = ddpm.sample(net, obs, args.horizon, 2, torch.Generator().manual_seed(8), denoise_step=step, **extra)
+    torch.testing.assert_close(again, ddpm.sample(net, obs, args.horizon, 2, torch.Generator().manual_seed(8),
+                                                  **extra), atol=1e-5, rtol=1e-5)
+
+
 # ------------------------------------------------------------------------------------------ keypoints and replay
 @needs_real_pusht
 def test_keypoints_match_dataset(pusht, pusht_zarr):

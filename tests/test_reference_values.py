@@ -279,7 +279,7 @@ class RecordingSampler:
     def __init__(self):
         self.histories = []
 
-    def sample(self, model, obs, horizon, action_dim, generator, *extra):
+    def sample(self, model, obs, horizon, action_dim, generator, *extra, **options):
         self.histories.append(obs.clone())
         call = len(self.histories) - 1
         chunk = torch.zeros(obs.shape[0], horizon, action_dim)

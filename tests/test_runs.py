@@ -5,14 +5,18 @@ import glob
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 import torch
 import zarr
 
-from conftest import (REPO, SCRIPTS, assert_clean_error, assert_same_pusht_scores, assert_same_weights, load_script,
-                      only_run_dir, run_inline, run_script)
+from conftest import (NET_TINY, REPO, SCRIPTS, TINY, assert_clean_error, assert_same_pusht_scores, assert_same_weights,
+                      load_script, only_run_dir, run_inline, run_script)
 
 each_script = pytest.mark.parametrize("script", SCRIPTS)
 NETWORK_NAME = {"dit1dlnet_pusht": "DiT1dLnet", "diffusion_policy_unet": "ConditionalUnet1D",
@@ -262,6 +266,8 @@ def test_not_a_zarr(script, tmp_path):
 COMMON_BAD_FLAGS = [
     ("resume-missing", ["--resume", "missing.pt"], ["--resume missing.pt", "does not exist"]),
     ("other-env", ["--env-id", "kitchen"], ["--env-id kitchen"]),
+    ("checkpoint-every-without-save", ["--checkpoint-every", "5"], ["--checkpoint-every", "--save-model"]),
+    ("checkpoint-every-negative", ["--checkpoint-every", "-1", "--save-model"], ["--checkpoint-every", "0"]),
 ]
 # Bad environments: a run is one process on one device (torchrun sets WORLD_SIZE for each of its processes).
 BAD_ENVIRONMENTS = [
@@ -331,10 +337,10 @@ def test_diverging_training_stops_and_keeps_last_good_checkpoint(pusht_zarr, tmp
     proc = run_inline(script, ["--dataset-path", pusht_zarr, "--save-model", "--total-steps", "40",
                                "--learning-rate", "10", "--lr-warmup-steps", "0", "--batch-size", "16"],
                       cwd=tmp_path)
-    line = assert_clean_error(proc, "the loss became nan", "its checkpoint of step", "--resume it")
+    line = assert_clean_error(proc, "the loss became nan by step", "its checkpoint of step", "--resume it")
     run_dir = only_run_dir(tmp_path)
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    failed_at = int(line.split("at step ")[1].split(";")[0])
+    failed_at = int(line.split("by step ")[1].split(";")[0])
     assert ckpt["step"] < failed_at
     assert f"its checkpoint of step {ckpt['step']} is kept in {Path('runs', run_dir.name, 'checkpoint.pt')}" in line
     assert all(torch.isfinite(t).all() for t in ckpt["model"].values())
@@ -355,7 +361,8 @@ def test_nan_loss_stops_without_touching_the_checkpoint(script, pusht_zarr, tmp_
     torch.save(poisoned, tmp_path / "poisoned.pt")
     before = ((run_dir / "checkpoint.pt").read_bytes(), (run_dir / "eval.json").read_text())
     proc = run_inline(script, flags + ["--resume", tmp_path / "poisoned.pt"], cwd=tmp_path)
-    assert_clean_error(proc, "the loss became nan at step 3",
+    # the loss is read at logging steps and before each checkpoint: here at step 3, where --log-every 1 logs it
+    assert_clean_error(proc, "the loss became nan by step 3",
                        f"its checkpoint of step 2 is kept in {Path('runs', run_dir.name)}/checkpoint.pt")
     assert ((run_dir / "checkpoint.pt").read_bytes(), (run_dir / "eval.json").read_text()) == before
 
@@ -516,3 +523,62 @@ def test_amp_bf16_and_compile_run_on_a_cpu(small_zarr, tmp_path):
     difference = max_difference(fp32["model"], results["bf16"]["model"])
     assert 1e-5 < difference < 0.05, difference
     assert max_difference(fp32["model"], results["compiled"]["model"]) < 1e-4
+
+
+def start_run(script: str, flags: list, cwd: Path) -> subprocess.Popen:
+    """conftest.run_script's command, started in the background."""
+    cwd.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, str(REPO / f"{script}.py"), *TINY, *NET_TINY[script], *map(str, flags)]
+    return subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def test_kill_9_with_checkpoint_every_resumes_bit_identical_to_the_uninterrupted_run(pusht_zarr, tmp_path):
+    """kill -9 mid-run with --checkpoint-every 20: the last of those checkpoints is kept, and the run resumes from it
+    to the same weights, generator, losses and scores as the run that was never stopped (SIGTERM, which writes a
+    checkpoint at any step: tests/test_paper_grid.py). That run also shows what a job log gets: the device line,
+    and a progress bar redrawn at most once a minute when stderr is no terminal."""
+    script = "dit1dlnet_pusht"
+    flags = ["--dataset-path", pusht_zarr, "--seed", "5", "--total-steps", "200", "--eval-every", "200",
+             "--eval-episodes", "1", "--num-envs", "1"]
+    (tmp_path / "whole").mkdir()
+    whole = run_script(script, flags + ["--save-model"], cwd=tmp_path / "whole")
+    assert whole.returncode == 0, whole.stderr
+    reference = only_run_dir(tmp_path / "whole")
+    expected = torch.load(reference / "checkpoint.pt", weights_only=False)
+    expected_losses = tensorboard_scalars(reference, "losses/loss")
+    expected_scores = json.loads((reference / "eval.json").read_text())["evaluations"][-1]["scores"]
+    no_gpu = "" if torch.cuda.is_available() else " (--cuda is on, but torch sees no usable GPU: training falls back"
+    assert whole.stdout.splitlines()[0].startswith("device: cpu" + no_gpu), whole.stdout
+    assert whole.stderr.count("train:") <= 3, whole.stderr  # drawn at the start and at the end, not 10 times a second
+    report = json.loads((reference / "eval.json").read_text())
+    assert report["run"] == {"device": whole.stdout.splitlines()[0][len("device: "):], "tf32": True, "amp": "none",
+                             "compile": False}
+    assert [e["compiled_sampling"] for e in report["evaluations"]] == [False]
+
+    killed = start_run(script, flags + ["--save-model", "--checkpoint-every", "20"], tmp_path / "kill")
+    deadline = time.time() + 120
+    while not list((tmp_path / "kill").glob("runs/*/checkpoint.pt")) and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    killed.kill()
+    killed.communicate(timeout=60)
+    assert killed.returncode == -signal.SIGKILL
+    killed_dir = only_run_dir(tmp_path / "kill")
+    killed_step = torch.load(killed_dir / "checkpoint.pt", weights_only=False)["step"]
+    assert 0 < killed_step < 200 and killed_step % 20 == 0, killed_step
+
+    expected_losses = dict(expected_losses)
+    for folder in (killed_dir,):
+        start = torch.load(folder / "checkpoint.pt", weights_only=False)["step"]
+        resumed = run_script(script, flags + ["--save-model", "--checkpoint-every", "20", "--resume",
+                                              folder / "checkpoint.pt"], cwd=folder.parents[1])
+        assert resumed.returncode == 0, resumed.stderr
+        final = torch.load(folder / "checkpoint.pt", weights_only=False)
+        assert final["step"] == 200
+        assert_same_weights(expected, final)
+        assert torch.equal(final["rng"]["generator"], expected["rng"]["generator"])
+        losses = dict(tensorboard_scalars(folder, "losses/loss"))  # the resumed run's values come last
+        assert [losses[n] for n in range(start + 1, 201)] == [expected_losses[n] for n in range(start + 1, 201)]
+        assert_same_pusht_scores(json.loads((folder / "eval.json").read_text())["evaluations"][-1]["scores"],
+                                 expected_scores)
