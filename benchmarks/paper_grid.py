@@ -17,10 +17,22 @@ Flags after `--` are appended to every command and replace a recipe flag of the 
 Every run starts in --workdir (default: the repository root), so its folder is <workdir>/runs/<env_id>__<exp_name>__
 <seed>__<time>/. The grid is resumable: a run whose eval.json reaches its --total-steps is skipped, and a run with a
 checkpoint.pt but no final evaluation is continued with `--resume` (the same flags). A SLURM task decides this when
-it starts (`--exec RUN_ID`), so resubmitting the same file after a time limit or a failure finishes the grid.
+it starts (`--exec RUN_ID`), so resubmitting the same file after a failure or a scancel finishes the grid.
+
+Stopping and preemption: on SIGTERM or SIGUSR1 a script saves its checkpoint at the end of its current step and exits
+75 ("preempted; resume me"). --exec passes these signals on to its run, and Ctrl-C as SIGTERM; --local sends its runs
+SIGTERM on any of the three; a second Ctrl-C kills them. SLURM sends a task USR1 --slurm-signal-s seconds before its
+time limit: the task then requeues itself (`scontrol requeue`), and its next start resumes the run. After SIGTERM
+(scancel, a preemption) it does not: SLURM requeues a preempted task itself where the partition says so; else submit
+the file again. A run's lock, <workdir>/runs/<run_id>.lock, refuses a second --exec or --local of it (exit 3) while
+it runs. A run that wants a GPU is refused on the CPU: `--gpus cpu` (--local), --allow-cpu (--exec) or `-- --no-cuda`
+run it there on purpose.
 """
+import fcntl
 import os
 import shlex
+import signal
+import socket
 import subprocess
 import sys
 import time
@@ -123,6 +135,12 @@ class Args:
     """#SBATCH --time of each task (an interrupted run resumes when the array is submitted again)"""
     slurm_cpus: int = 10
     """#SBATCH --cpus-per-task (robomimic and Kitchen evaluate in 10 env processes)"""
+    slurm_mem: str = "16G"
+    """#SBATCH --mem of each task (robomimic and Kitchen evaluate in 10 env workers, ten robosuite ones take ~8 GB)"""
+    slurm_signal_s: int = 180
+    """seconds before a task's time limit that SLURM sends USR1: the run ends its step (or evaluation) and saves"""
+    allow_cpu: bool = False
+    """--exec and the --slurm file's tasks: run a run that wants a GPU on the CPU when torch sees none (else refused)"""
     sbatch: List[str] = field(default_factory=list)
     """extra #SBATCH options, e.g. --sbatch=--partition=gpu --sbatch=--account=lab"""
 
@@ -386,78 +404,243 @@ def check_data(runs: list, workdir: Path, offline: bool, out=sys.stdout) -> list
 
 
 # --------------------------------------------------------------------------------------------------- launching
-def launch(run: Run, workdir: Path, log=None, env=None) -> subprocess.Popen:
-    """Start one run (resumed where it has a checkpoint) with its output to `log`; None when it is already done."""
-    status, path = run_status(run, workdir)
-    if status == "done":
-        return None
-    cmd = command(run, workdir, path if status == "resume" else None, python=sys.executable)
-    line = f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {'resume' if status == 'resume' else 'start'}: " \
-           f"{shlex.join(cmd)}\n"
+PREEMPTED = 75  # a script's exit status after SIGTERM or SIGUSR1, its checkpoint saved: "resume me" (EX_TEMPFAIL)
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT)
+
+
+class AlreadyRunning(Exception):
+    pass
+
+
+def slurm_job_id(environ=os.environ) -> Optional[str]:
+    """The id `scontrol requeue` takes: <array job>_<task> for an array task, else the job's; None outside SLURM."""
+    if environ.get("SLURM_ARRAY_JOB_ID") and environ.get("SLURM_ARRAY_TASK_ID"):
+        return f"{environ['SLURM_ARRAY_JOB_ID']}_{environ['SLURM_ARRAY_TASK_ID']}"
+    return environ.get("SLURM_JOB_ID")
+
+
+def lock_run(run: Run, workdir: Path) -> int:
+    """Lock <workdir>/runs/<run_id>.lock (a file, which run_status's run folders <run_id>__<time>/ never match), write
+    its holder into it and return its descriptor; raise AlreadyRunning, naming the holder, when another process has it.
+
+    flock(LOCK_EX | LOCK_NB) excludes the other processes of this host, and those of other hosts on NFSv4 (Linux sends
+    flock to the server as a whole-file lock), but not on a share mounted with local_lock=flock or all (Lustre: only
+    with its `flock` mount option). The lock belongs to the open file, which the run inherits (launch's pass_fds): it
+    holds until the run and this process have both exited, however they end (the NFSv4 server drops a dead node's
+    locks when its lease runs out). The file stays: deleting it would let two processes lock two files of one name."""
+    path = workdir / "runs" / f"{run.run_id}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.read(fd, 1000).decode(errors="replace").strip() or "a process that has not written its name yet"
+        os.close(fd)
+        raise AlreadyRunning(f"already running ({holder}; lock {path})")
+    except OSError as exc:  # a file system without locks: run, and say that nothing refuses a second start
+        print(f"warning: cannot lock {path} ({exc.strerror}): a second --exec or --local of {run.run_id} would not be "
+              "refused", file=sys.stderr)
+        return fd
+    os.ftruncate(fd, 0)
+    os.write(fd, f"host {socket.gethostname()}, pid {os.getpid()}, SLURM job {slurm_job_id() or '-'}, since "
+                 f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n".encode())
+    return fd
+
+
+def launch(run: Run, workdir: Path, lock: int, resume: Optional[Path] = None, log=None,
+           env=None) -> subprocess.Popen:
+    """Start one run (with --resume `resume`) with its output to `log`, holding `lock` for its lifetime. Outside SLURM
+    the run has a process group of its own, so that a Ctrl-C in the terminal reaches only this process, which asks the
+    run to stop with SIGTERM; under SLURM it stays in the task's group, which every SLURM process tracker signals and
+    kills at the task's end."""
+    cmd = command(run, workdir, resume, python=sys.executable)
+    line = f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {'resume' if resume else 'start'}: {shlex.join(cmd)}\n"
     (log or sys.stdout).write(line)
     (log or sys.stdout).flush()
+    # tqdm (4.66 and later) takes TQDM_* variables as its defaults: in a log file, a bar redraws once a minute
+    tqdm_env = {} if log is None and sys.stderr.isatty() else {"TQDM_MININTERVAL": "60"}
     return subprocess.Popen(cmd, cwd=workdir, stdout=log, stderr=subprocess.STDOUT if log else None,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
+                            env={**tqdm_env, **os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}, pass_fds=(lock,),
+                            process_group=None if "SLURM_JOB_ID" in os.environ else 0)
+
+
+def check_gpu_slots(runs: list, slots: list):
+    """--local: refuse a GPU slot in which torch would see no GPU. Each slot is probed in a subprocess with its
+    CUDA_VISIBLE_DEVICES, as its runs get it: the variable indexes the GPUs a process sees without it, not those of
+    this process's own CUDA_VISIBLE_DEVICES, and torch reads it once, when CUDA starts."""
+    gpu_slots = list(dict.fromkeys(s for s in slots if s != "cpu"))
+    if not gpu_slots or all("--no-cuda" in run.flags for run in runs):
+        return
+    probe = "import torch; print(int(torch.cuda.is_available()))"
+    probes = {slot: subprocess.Popen([sys.executable, "-c", probe], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                     text=True, env={**os.environ, "CUDA_VISIBLE_DEVICES": slot}) for slot in gpu_slots}
+    blind = [slot for slot, proc in probes.items() if proc.communicate()[0].strip() != "1"]
+    if blind:
+        raise UserError(f"--gpus {','.join(blind)}: torch sees no GPU with CUDA_VISIBLE_DEVICES={blind[0]}; check the "
+                        "driver (nvidia-smi) and that the slot is a GPU index of this machine, or run on the CPU on "
+                        "purpose with a `cpu` slot (--gpus cpu) or -- --no-cuda")
 
 
 def run_local(runs: list, workdir: Path, slots: list) -> int:
-    """One run per slot at a time, the queue in table order; returns the number of failed runs."""
+    """One run per slot at a time, the queue in table order. SIGINT (Ctrl-C), SIGTERM and SIGUSR1 stop the grid: no
+    run starts any more, and each running one is sent SIGTERM, saves its checkpoint at the end of its step and exits
+    75; this waits for them, and a second Ctrl-C kills them. Returns the exit status: 128 + the signal when stopped,
+    1 when a run failed, 75 when one was preempted, 3 when one was running elsewhere, else 0."""
     (workdir / "logs").mkdir(parents=True, exist_ok=True)
-    queue, active, failed, done, skipped = list(runs), {}, [], 0, 0
-    total = len(runs)
+    queue, active, failed, preempted, elsewhere, done, skipped = list(runs), {}, [], [], [], 0, 0
+    total, received, stopping, killed = len(runs), [], False, False
+    previous = {s: signal.signal(s, lambda signum, _frame: received.append(signum)) for s in STOP_SIGNALS}
     try:
         while queue or active:
-            for slot in [s for s in slots if s not in active]:
+            if received and not stopping:
+                stopping, queue = True, []
+                for run, proc, *_ in active.values():
+                    proc.send_signal(signal.SIGTERM)
+                print(f"stopping ({signal.Signals(received[0]).name}): asked {len(active)} running runs to save their "
+                      "checkpoint and exit; waiting for them (Ctrl-C again kills them, losing their steps since their "
+                      "last checkpoint)", file=sys.stderr, flush=True)
+            if received.count(signal.SIGINT) > 1 and not killed:
+                killed = True
+                for run, proc, *_ in active.values():
+                    proc.kill()
+            for index, slot in [(i, s) for i, s in enumerate(slots) if i not in active]:  # a slot may repeat
                 while queue:
                     run = queue.pop(0)
-                    log = open(workdir / "logs" / f"{run.run_id}.log", "a")
-                    visible = "" if slot == "cpu" else slot
-                    proc = launch(run, workdir, log, env={"CUDA_VISIBLE_DEVICES": visible})
-                    if proc is None:
-                        log.close()
+                    try:
+                        lock = lock_run(run, workdir)
+                    except AlreadyRunning as exc:
+                        elsewhere.append(run.run_id)
+                        print(f"skip {run.run_id}: {exc}", flush=True)
+                        continue
+                    status, path = run_status(run, workdir)
+                    if status == "done":
+                        os.close(lock)
                         skipped += 1
                         print(f"skip {run.run_id}: complete", flush=True)
                         continue
-                    active[slot] = (run, proc, log, time.time())
+                    log = open(workdir / "logs" / f"{run.run_id}.log", "a")
+                    visible = "" if slot == "cpu" else slot
+                    proc = launch(run, workdir, lock, path if status == "resume" else None, log,
+                                  env={"CUDA_VISIBLE_DEVICES": visible})
+                    active[index] = (run, proc, log, lock, time.time())
                     print(f"[{total - len(queue)}/{total}] {run.run_id} on {'GPU ' + slot if visible else 'CPU'} "
                           f"-> {log.name}", flush=True)
                     break
-            for slot, (run, proc, log, start) in list(active.items()):
+            for index, (run, proc, log, lock, start) in list(active.items()):
                 if proc.poll() is not None:
                     log.close()
-                    del active[slot]
-                    ok = proc.returncode == 0 and run_status(run, workdir)[0] == "done"
-                    done += ok
-                    if not ok:
+                    os.close(lock)
+                    del active[index]
+                    code = proc.returncode
+                    if code == 0 and run_status(run, workdir)[0] == "done":
+                        done, outcome = done + 1, "done"
+                    elif code == PREEMPTED or (stopping and code < 0):  # saved, or killed: its last checkpoint stays
+                        preempted.append(run.run_id)
+                        outcome = "preempted"
+                    else:
                         failed.append(run.run_id)
-                    print(f"{'done' if ok else 'FAILED'} {run.run_id} (exit {proc.returncode}, "
-                          f"{time.time() - start:.0f} s)", flush=True)
+                        outcome = "FAILED"
+                    print(f"{outcome} {run.run_id} (exit {code}, {time.time() - start:.0f} s)", flush=True)
             time.sleep(0.5)
-    except KeyboardInterrupt:
-        for run, proc, log, _ in active.values():
-            proc.terminate()
-            proc.wait()
-            log.close()
-        print("interrupted: the stopped runs resume from their last checkpoint when the grid starts again",
-              file=sys.stderr)
-        return 130
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     print(f"grid: {done} finished, {skipped} already complete, {len(failed)} failed"
-          + (f" ({', '.join(failed)}; see {workdir / 'logs'})" if failed else ""))
-    return len(failed)
+          + (f" ({', '.join(failed)}; see {workdir / 'logs'})" if failed else "")
+          + (f", {len(preempted)} preempted (they resume from their checkpoint when the grid starts again)"
+             if preempted else "") + (f", {len(elsewhere)} running elsewhere" if elsewhere else ""), flush=True)
+    if stopping:
+        return 128 + received[0]
+    return 1 if failed else PREEMPTED if preempted else 3 if elsewhere else 0
+
+
+def exec_run(run: Run, workdir: Path, allow_cpu: bool) -> int:
+    """--exec: skip, resume or start one run in this process's allocation, holding its lock; returns the exit status.
+
+    SIGTERM and SIGUSR1 are passed on to the run, and SIGINT as SIGTERM (a second SIGINT kills it); the run saves its
+    checkpoint at the end of its step and exits 75. After SIGUSR1, SLURM's notice before the time limit (the file's
+    --signal=B:USR1@...: B sends it to the batch shell, which `exec`s this process), the task requeues itself
+    (`scontrol requeue`), and its next start resumes the run. After SIGTERM (scancel, a preemption) it does not: a
+    requeue would undo a scancel, and SLURM requeues a preempted task itself where the partition says so."""
+    lock = lock_run(run, workdir)
+    status, path = run_status(run, workdir)
+    if status == "done":
+        os.close(lock)
+        print(f"skip {run.run_id}: complete")
+        return 0
+    if "--no-cuda" not in run.flags and not allow_cpu:
+        import torch  # here only: the other modes need no torch
+
+        if not torch.cuda.is_available():
+            raise UserError(f"--exec {run.run_id}: torch sees no GPU here (CUDA_VISIBLE_DEVICES="
+                            f"{os.environ.get('CUDA_VISIBLE_DEVICES', 'unset')}); check the driver (nvidia-smi), the "
+                            "job's --gres and CUDA_VISIBLE_DEVICES, or run on the CPU on purpose with --allow-cpu")
+    received, child = [], []
+
+    def relay(signum):
+        if signum != signal.SIGINT:
+            return signum
+        return signal.SIGKILL if received.count(signal.SIGINT) > 1 else signal.SIGTERM
+
+    def forward(signum, _frame):
+        received.append(signum)
+        for proc in child:
+            proc.send_signal(relay(signum))
+
+    previous = {s: signal.signal(s, forward) for s in STOP_SIGNALS}
+    try:
+        child.append(launch(run, workdir, lock, path if status == "resume" else None))
+        if received:  # a signal came before the run existed
+            child[0].send_signal(relay(received[-1]))
+        code = child[0].wait()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        os.close(lock)  # before a requeue: the next start must find the lock free
+    if code == 0:
+        return 0
+    if code != PREEMPTED and not (received and code < 0):  # killed after a signal: its last checkpoint stays
+        return 128 - code if code < 0 else code
+    status, path = run_status(run, workdir)
+    resumes = f"it resumes from {path}" if status == "resume" else "it starts again (it had saved no checkpoint)"
+    stopped = f"preempted: {run.run_id} stopped (exit {code}" + (
+        f" after {signal.Signals(received[-1]).name})" if received else ")")
+    job = slurm_job_id()
+    if job is None:
+        print(f"{stopped}; {resumes} on the next --exec", flush=True)
+    elif signal.SIGUSR1 in received:
+        try:
+            requeue = subprocess.run(["scontrol", "requeue", job], capture_output=True, text=True)
+            error = (requeue.stderr.strip() or f"exit {requeue.returncode}") if requeue.returncode else None
+        except OSError as exc:
+            error = str(exc)
+        if error is None:
+            print(f"{stopped}; requeued SLURM job {job}: {resumes}", flush=True)
+        else:
+            print(f"{stopped}; `scontrol requeue {job}` failed ({error}): submit the file again and {resumes}",
+                  file=sys.stderr, flush=True)
+    else:
+        print(f"{stopped}; not requeued (scancel, or a preemption, which SLURM requeues itself where the partition "
+              f"says so): submit the file again and {resumes}", flush=True)
+    return PREEMPTED
 
 
 def slurm_script(runs: list, args: Args, extra: list) -> str:
     """A job array with one case per run: the task calls this file with --exec, which skips, resumes or starts it."""
     workdir = Path(args.workdir).resolve()
     grid = [sys.executable, str(REPO / "benchmarks" / "paper_grid.py"), "--recipe", args.recipe,
-            "--workdir", str(workdir), *(["--kitchen-env-id", args.kitchen_env_id] if args.kitchen_env_id else [])]
+            "--workdir", str(workdir), *(["--kitchen-env-id", args.kitchen_env_id] if args.kitchen_env_id else []),
+            *(["--allow-cpu"] if args.allow_cpu else [])]
     lines = ["#!/bin/bash", f"#SBATCH --job-name=dit1dlnet-grid", f"#SBATCH --array=0-{len(runs) - 1}",
              "#SBATCH --gres=gpu:1", "#SBATCH --ntasks=1", f"#SBATCH --cpus-per-task={args.slurm_cpus}",
-             f"#SBATCH --time={args.slurm_time}", f"#SBATCH --output={workdir}/logs/%x_%A_%a.out",
-             *[f"#SBATCH {option}" for option in args.sbatch],
+             f"#SBATCH --mem={args.slurm_mem}", f"#SBATCH --time={args.slurm_time}",
+             f"#SBATCH --signal=B:USR1@{args.slurm_signal_s}", "#SBATCH --requeue", "#SBATCH --open-mode=append",
+             f"#SBATCH --output={workdir}/logs/%x_%A_%a.out", *[f"#SBATCH {option}" for option in args.sbatch],
              f"# {len(runs)} runs of the paper's grid (--recipe {args.recipe}), written by benchmarks/paper_grid.py.",
-             "# Submit it again to finish what a time limit or a failure left: each task skips its run when complete",
-             "# and resumes it from its checkpoint when interrupted. Each case's comment is its run's command.",
+             f"# {args.slurm_signal_s} s before its time limit, a task gets USR1 (B: this shell, which execs --exec):",
+             "# its run saves its checkpoint and the task requeues itself to go on (its log appended to). Submit the",
+             "# file again after a failure or a scancel: each task skips its run when complete and resumes it from",
+             "# its checkpoint when interrupted. Each case's comment is its run's command.",
              "set -euo pipefail", f"cd {shlex.quote(str(workdir))}", 'case "$SLURM_ARRAY_TASK_ID" in']
     for index, run in enumerate(runs):
         lines.append(f"  # {shlex.join(command(run, workdir))}")
@@ -479,6 +662,8 @@ if __name__ == "__main__":
                  if getattr(args, m) not in (None, False)]
         if len(modes) != 1:
             raise UserError("pass one of --dry-run, --check-data, --slurm FILE, --local or --exec RUN_ID")
+        if args.allow_cpu and not (args.exec or args.slurm):
+            raise UserError("--allow-cpu is for --exec and --slurm; with --local, name a cpu slot (--gpus cpu)")
         runs = select(build_grid(args.recipe, args.kitchen_env_id, extra), args.filter)
         if args.exec is not None:
             runs = [r for r in runs if r.run_id == args.exec]
@@ -511,13 +696,13 @@ if __name__ == "__main__":
             slots = [s.strip() for s in args.gpus.split(",") if s.strip()]
             if not slots:
                 raise UserError("--gpus names no slot; e.g. --gpus 0,1 or --gpus cpu")
-            raise SystemExit(1 if run_local(runs, workdir, slots) else 0)
+            check_gpu_slots(runs, slots)
+            raise SystemExit(run_local(runs, workdir, slots))
         else:  # --exec: one run, in this process's GPU allocation
-            proc = launch(runs[0], workdir)
-            if proc is None:
-                print(f"skip {runs[0].run_id}: complete")
-                raise SystemExit(0)
-            raise SystemExit(proc.wait())
+            raise SystemExit(exec_run(runs[0], workdir, args.allow_cpu))
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2)
+    except AlreadyRunning as exc:
+        print(f"error: --exec {args.exec}: {exc}; wait for it, or stop it first", file=sys.stderr)
+        raise SystemExit(3)

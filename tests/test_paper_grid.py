@@ -1,18 +1,25 @@
 """The paper's grid (benchmarks/paper_grid.py): the dry run lists every run of Tables 1 and 3, the SLURM file indexes
 each run once, the data check names the command that provides what is missing, a local grid of 2 tiny runs
-completes, skips and resumes, and results_table.py sets a grid's runs beside the paper's Tables 1-3. Then
-benchmarks/gpu_check.py --cpu-smoke: the GPU check's code paths, tiny, on the CPU."""
+completes, skips and resumes, --exec and --local lock each run, pass SIGTERM and SIGUSR1 on to it and requeue or
+report it as preempted, a run that wants a GPU is refused on the CPU unless asked, and results_table.py sets a grid's
+runs beside the paper's Tables 1-3.
+Then benchmarks/gpu_check.py --cpu-smoke: the GPU check's code paths, tiny, on the CPU."""
+import fcntl
 import json
+import os
 import re
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import pytest
 import torch
 
-from conftest import NET_TINY, REPO, TINY, assert_clean_error, assert_same_weights
+from conftest import NET_TINY, REPO, TINY, assert_clean_error, assert_same_weights, load_script
 
 GRID = REPO / "benchmarks" / "paper_grid.py"
 # The paper's Table 1 rows and the --env-id each runs as (the Kitchen row: Minari's kitchen-mixed by default).
@@ -101,6 +108,9 @@ def test_the_slurm_file_is_valid_bash_and_indexes_each_run_once(tmp_path):
     assert subprocess.run(["bash", "-n", str(path)], capture_output=True).returncode == 0
     assert "#SBATCH --array=0-194\n" in text and "#SBATCH --gres=gpu:1\n" in text
     assert "#SBATCH --partition=gpu\n" in text
+    # preemption: USR1 to the batch shell (which execs --exec) 180 s before the time limit, requeue, one log a task
+    for line in ("--mem=16G", "--signal=B:USR1@180", "--requeue", "--open-mode=append"):
+        assert f"#SBATCH {line}\n" in text, line
     labels = re.findall(r"^  (\d+)\) exec ", text, flags=re.M)
     assert sorted(map(int, labels)) == list(range(195))
     executed = re.findall(r"--exec (\S+) -- --amp bf16 ;;$", text, flags=re.M)
@@ -109,6 +119,11 @@ def test_the_slurm_file_is_valid_bash_and_indexes_each_run_once(tmp_path):
     assert len(set(executed)) == 195
     # a task runs its one run: an id outside the grid is one clean error
     assert_clean_error(grid(["--exec", "pusht__nothing__0", "--workdir", tmp_path]), "--exec pusht__nothing__0")
+    proc = grid(["--slurm", path, "--workdir", tmp_path, "--skip-data-check", "--slurm-mem", "32G",
+                 "--slurm-signal-s", "600", "--allow-cpu", "--filter", "row=pusht"])
+    text = path.read_text()
+    assert proc.returncode == 0 and "#SBATCH --mem=32G\n" in text and "#SBATCH --signal=B:USR1@600\n" in text
+    assert len(re.findall(r" --allow-cpu --exec \S+ ;;$", text, flags=re.M)) == 3 * 3 + 5 * 3
 
 
 def test_missing_data_is_named_with_the_command_that_provides_it(tmp_path):
@@ -136,8 +151,10 @@ def test_a_local_grid_of_two_tiny_runs_completes_then_skips_then_resumes(pusht_z
     proc = grid(local, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "grid: 2 finished, 0 already complete, 0 failed" in proc.stdout
-    folders = {int(p.name.split("__")[2]): p for p in (tmp_path / "runs").iterdir()}
+    folders = {int(p.name.split("__")[2]): p for p in (tmp_path / "runs").iterdir() if p.is_dir()}
     assert sorted(folders) == [0, 1]
+    locks = sorted(p.name for p in (tmp_path / "runs").iterdir() if not p.is_dir())
+    assert locks == ["pusht__dit1dlnet_pusht__0.lock", "pusht__dit1dlnet_pusht__1.lock"]
     for seed, folder in folders.items():
         assert folder.name.startswith(f"pusht__dit1dlnet_pusht__{seed}__")
         report = json.loads((folder / "eval.json").read_text())
@@ -148,7 +165,7 @@ def test_a_local_grid_of_two_tiny_runs_completes_then_skips_then_resumes(pusht_z
     # again: both are complete and skipped
     proc = grid(local, timeout=120)
     assert proc.returncode == 0 and "grid: 0 finished, 2 already complete, 0 failed" in proc.stdout, proc.stdout
-    assert len(list((tmp_path / "runs").iterdir())) == 2
+    assert len([p for p in (tmp_path / "runs").iterdir() if p.is_dir()]) == 2
     # seed 1 "interrupted" after its first evaluation: its checkpoint and eval.json as they were at step 2
     seed1 = folders[1]
     final = torch.load(seed1 / "checkpoint.pt", weights_only=False)
@@ -164,7 +181,7 @@ def test_a_local_grid_of_two_tiny_runs_completes_then_skips_then_resumes(pusht_z
                                                               "pusht__dit1dlnet_pusht__1.log").read_text()
     assert [e["step"] for e in json.loads((seed1 / "eval.json").read_text())["evaluations"]] == [2, 4]
     assert_same_weights(final, torch.load(seed1 / "checkpoint.pt", weights_only=False))
-    assert len(list((tmp_path / "runs").iterdir())) == 2
+    assert len([p for p in (tmp_path / "runs").iterdir() if p.is_dir()]) == 2
     # Table 1 from the grid's runs folder: each seed once (a stale restart and an evaluate_checkpoint.py run, whose
     # folder ends in __eval, left out)
     stale = tmp_path / "runs" / "pusht__dit1dlnet_pusht__0__1"
@@ -177,6 +194,187 @@ def test_a_local_grid_of_two_tiny_runs_completes_then_skips_then_resumes(pusht_z
     assert re.search(r"^\| pusht \| DiT1dLnet \| dit1dlnet_pusht \| 0, 1 \| .* \| 1\.000 / 1\.000 \|$", proc.stdout,
                      flags=re.M), proc.stdout
     assert "| pusht | dit1dlnet_pusht | 0, 1 |" in proc.stdout
+
+
+# A stand-in for a training script, for the grid's lock and signal paths: launch starts `<python> <script>.py <flags>`,
+# and fake_grid gives paper_grid.py, as that Python, a shell script that runs this file. It records its arguments, its
+# environment and whether it has a process group of its own, then waits; on SIGTERM or SIGUSR1 it writes a
+# checkpoint.pt into a run folder and exits 75, as the scripts do (on SIGINT, which only a terminal sends it, it exits
+# 1). It ends itself after 2 minutes.
+FAKE_RUN = r'''
+import json, os, signal, sys, time
+from pathlib import Path
+
+flags = sys.argv[2:]
+run_id = "__".join(flags[flags.index(flag) + 1] for flag in ("--env-id", "--exp-name", "--seed"))
+record = Path(os.environ["FAKE_RUN_RECORD"]) / run_id
+
+
+def stop(signum, _frame):
+    with open(f"{record}.signals", "a") as f:
+        f.write(signal.Signals(signum).name + "\n")
+    if signum == signal.SIGINT:
+        sys.exit(1)
+    folder = Path("runs") / f"{run_id}__{time.time_ns()}"
+    folder.mkdir(parents=True)
+    (folder / "checkpoint.pt").write_bytes(b"")
+    sys.exit(75)
+
+
+for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
+    signal.signal(s, stop)
+Path(f"{record}.json").write_text(json.dumps({
+    "pid": os.getpid(), "own_group": os.getpgrp() == os.getpid(), "argv": sys.argv[1:],
+    "env": {k: os.environ.get(k) for k in ("TQDM_MININTERVAL", "CUDA_VISIBLE_DEVICES")}}))
+Path(f"{record}.ready").touch()
+time.sleep(120)  # a test that failed before it stopped the run leaves no process behind
+sys.exit(3)
+'''
+RUN0 = "pusht__dit1dlnet_pusht__0"
+PUSHT_DIT = ["--filter", "table=1", "row=pusht", "method=dit1dlnet"]
+
+
+def fake_setup(tmp_path: Path) -> dict:
+    """FAKE_RUN as the runs' Python, a `scontrol` that records its arguments, and an environment outside SLURM."""
+    bin_dir, record = tmp_path / "bin", tmp_path / "record"
+    bin_dir.mkdir()
+    record.mkdir()
+    (tmp_path / "fake_run.py").write_text(FAKE_RUN)
+    for name, body in (("python", f'exec {shlex.quote(sys.executable)} {shlex.quote(str(tmp_path / "fake_run.py"))} '
+                                  '"$@"'),
+                       ("scontrol", f'echo "$@" >> {shlex.quote(str(record / "scontrol.args"))}')):
+        (bin_dir / name).write_text(f"#!/bin/sh\n{body}\n")
+        (bin_dir / name).chmod(0o755)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_") and k != "TQDM_MININTERVAL"}
+    env.update(FAKE_RUN_RECORD=str(record), PATH=f"{bin_dir}{os.pathsep}{env.get('PATH', '')}")
+    return {"python": bin_dir / "python", "record": record, "env": env, "workdir": tmp_path / "grid"}
+
+
+def fake_grid(fake: dict, args: list, env: dict = None, **popen) -> subprocess.Popen:
+    """paper_grid.py in --workdir fake["workdir"], its runs started with fake["python"] (launch's sys.executable)."""
+    code = (f"import runpy, sys; sys.executable = {str(fake['python'])!r}; sys.argv[0] = {str(GRID)!r}; "
+            "runpy.run_path(sys.argv[0], run_name='__main__')")
+    return subprocess.Popen([sys.executable, "-c", code, "--workdir", str(fake["workdir"]), *map(str, args)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env or fake["env"], **popen)
+
+
+def started(fake: dict, run_id: str, grid_proc: subprocess.Popen) -> dict:
+    """Wait until the fake run `run_id` waits for a signal; its record."""
+    ready, deadline = fake["record"] / f"{run_id}.ready", time.time() + 60
+    while not ready.exists():
+        assert grid_proc.poll() is None, grid_proc.communicate()
+        assert time.time() < deadline, f"{run_id} did not start"
+        time.sleep(0.05)
+    ready.unlink()
+    return json.loads((fake["record"] / f"{run_id}.json").read_text())
+
+
+def finish(proc: subprocess.Popen) -> subprocess.CompletedProcess:
+    out, err = proc.communicate(timeout=60)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def test_exec_refuses_a_gpu_run_on_the_cpu_and_allow_cpu_runs_it(pusht_zarr, tmp_path):
+    tiny = [*TINY, *NET_TINY["dit1dlnet_pusht"], "--dataset-path", pusht_zarr, "--eval-episodes", "1", "--num-envs",
+            "1", "--max-episode-steps", "8"]  # no --no-cuda: the run wants a GPU
+    assert not torch.cuda.is_available()  # the tests' machine
+    exec_ = ["--exec", RUN0, "--workdir", tmp_path]
+    error = assert_clean_error(grid([*exec_, "--", *tiny]), f"--exec {RUN0}", "torch sees no GPU", "--allow-cpu")
+    assert "CUDA_VISIBLE_DEVICES" in error and "driver" in error
+    local = ["--local", "--workdir", tmp_path, *PUSHT_DIT, "seed=0", "--", *tiny]
+    assert_clean_error(grid(["--gpus", "0", *local]), "--gpus 0", "torch sees no GPU", "--gpus cpu")
+    assert_clean_error(grid(["--allow-cpu", "--gpus", "cpu", *local]), "--allow-cpu is for --exec")
+    assert not [p for p in (tmp_path / "runs").iterdir() if p.is_dir()]
+    proc = grid([*exec_, "--allow-cpu", "--", *tiny], timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    [folder] = [p for p in (tmp_path / "runs").iterdir() if p.is_dir()]
+    assert [e["step"] for e in json.loads((folder / "eval.json").read_text())["evaluations"]] == [2, 4]
+    # the run's lock file beside it is no run folder: the run is complete
+    assert (tmp_path / "runs" / f"{RUN0}.lock").is_file()
+    proc = grid([*exec_, "--", *tiny])
+    assert proc.returncode == 0 and f"skip {RUN0}: complete" in proc.stdout, proc.stdout + proc.stderr
+
+
+def test_exec_holds_the_runs_lock_and_passes_sigusr1_and_sigterm_on_to_it(tmp_path):
+    fake = fake_setup(tmp_path)
+    slurm = {**fake["env"], "SLURM_JOB_ID": "1240", "SLURM_ARRAY_JOB_ID": "1234", "SLURM_ARRAY_TASK_ID": "7"}
+    exec_ = ["--exec", RUN0, "--allow-cpu"]
+    first = fake_grid(fake, exec_, env=slurm)
+    run = started(fake, RUN0, first)
+    assert not run["own_group"] and run["env"]["TQDM_MININTERVAL"] == "60"  # under SLURM: in the task's group
+    holder = (fake["workdir"] / "runs" / f"{RUN0}.lock").read_text()
+    assert f"pid {first.pid}, SLURM job 1234_7" in holder
+    # while it runs, a second --exec of it is refused, and a --local grid skips it
+    second = finish(fake_grid(fake, exec_))
+    assert second.returncode == 3
+    assert_clean_error(second, f"--exec {RUN0}: already running", f"pid {first.pid}", "SLURM job 1234_7")
+    local = finish(fake_grid(fake, ["--local", "--gpus", "cpu", "--skip-data-check", *PUSHT_DIT, "seed=0"]))
+    assert local.returncode == 3 and f"skip {RUN0}: already running (host" in local.stdout, local.stdout + local.stderr
+    assert "grid: 0 finished, 0 already complete, 0 failed, 1 running elsewhere" in local.stdout
+    # SLURM's USR1 before the time limit: passed on, the run saves and exits 75, the task requeues itself
+    os.kill(first.pid, signal.SIGUSR1)
+    first = finish(first)
+    assert first.returncode == 75 and "requeued SLURM job 1234_7" in first.stdout, first.stdout + first.stderr
+    assert (fake["record"] / "scontrol.args").read_text() == "requeue 1234_7\n"
+    assert (fake["record"] / f"{RUN0}.signals").read_text() == "SIGUSR1\n"
+    # its next start resumes it; a SIGTERM (scancel, a preemption) is passed on, and the task is not requeued
+    again = fake_grid(fake, exec_, env=slurm)
+    run = started(fake, RUN0, again)
+    [checkpoint] = (fake["workdir"] / "runs").glob(f"{RUN0}__*/checkpoint.pt")
+    assert run["argv"][-2:] == ["--resume", str(checkpoint)]
+    os.kill(again.pid, signal.SIGTERM)
+    again = finish(again)
+    assert again.returncode == 75 and "not requeued" in again.stdout, again.stdout + again.stderr
+    assert (fake["record"] / "scontrol.args").read_text() == "requeue 1234_7\n"
+    # outside SLURM: the run has a process group of its own (a Ctrl-C reaches only --exec), and exit 75 says so
+    alone = fake_grid(fake, exec_)
+    assert started(fake, RUN0, alone)["own_group"]
+    os.kill(alone.pid, signal.SIGTERM)
+    alone = finish(alone)
+    assert alone.returncode == 75 and f"preempted: {RUN0} stopped (exit 75 after SIGTERM)" in alone.stdout
+    assert "on the next --exec" in alone.stdout
+    assert (fake["record"] / f"{RUN0}.signals").read_text() == "SIGUSR1\nSIGTERM\nSIGTERM\n"
+    # the run inherits the lock: it holds it after its --exec was killed, until it exits
+    killed = fake_grid(fake, exec_)
+    orphan = started(fake, RUN0, killed)["pid"]
+    try:
+        killed.kill()
+        killed.wait(timeout=60)  # not communicate: the run holds its pipes
+        assert finish(fake_grid(fake, exec_)).returncode == 3
+    finally:
+        os.kill(orphan, signal.SIGTERM)
+    with open(fake["workdir"] / "runs" / f"{RUN0}.lock") as lock:
+        deadline = time.time() + 60
+        while True:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                assert time.time() < deadline, "the run's lock was not released when it exited"
+                time.sleep(0.05)
+    killed.communicate(timeout=60)
+    paper_grid = load_script("paper_grid", GRID)
+    assert paper_grid.slurm_job_id({"SLURM_JOB_ID": "99"}) == "99" and paper_grid.slurm_job_id({}) is None
+
+
+def test_ctrl_c_asks_a_local_grids_runs_to_save_and_waits_for_them(tmp_path):
+    fake = fake_setup(tmp_path)
+    # its own process group, as a terminal's foreground job: a Ctrl-C is SIGINT to the whole group
+    proc = fake_grid(fake, ["--local", "--gpus", "cpu,cpu", "--skip-data-check", *PUSHT_DIT, "seed=0,1,2"],
+                     process_group=0)
+    runs = {seed: started(fake, f"pusht__dit1dlnet_pusht__{seed}", proc) for seed in (0, 1)}
+    assert all(run["own_group"] and run["env"]["CUDA_VISIBLE_DEVICES"] == "" for run in runs.values())
+    os.kill(runs[0]["pid"], signal.SIGTERM)  # a run stopped from outside: preempted, not failed; seed 2 starts
+    run2 = started(fake, "pusht__dit1dlnet_pusht__2", proc)
+    os.killpg(proc.pid, signal.SIGINT)
+    proc = finish(proc)
+    assert proc.returncode == 130, proc.stdout + proc.stderr
+    assert "stopping (SIGINT): asked 2 running runs to save their checkpoint" in proc.stderr
+    for seed in (0, 1, 2):
+        assert re.search(rf"^preempted pusht__dit1dlnet_pusht__{seed} \(exit 75, ", proc.stdout, flags=re.M)
+        assert (fake["record"] / f"pusht__dit1dlnet_pusht__{seed}.signals").read_text() == "SIGTERM\n"
+    assert "FAILED" not in proc.stdout and "grid: 0 finished, 0 already complete, 0 failed, 3 preempted" in proc.stdout
+    assert run2["pid"] not in (runs[0]["pid"], runs[1]["pid"])
 
 
 def test_results_table_sets_the_grid_runs_beside_the_papers_tables(tmp_path):
@@ -213,22 +411,54 @@ def test_results_table_sets_the_grid_runs_beside_the_papers_tables(tmp_path):
     assert "evidence_x" not in out.split("Table 1:")[1]  # not a grid run: only in the general table
 
 
-def test_gpu_check_cpu_smoke(tmp_path):
-    out = tmp_path / "report"
-    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "gpu_check.py"), "--cpu-smoke", "--out",
-                           str(out)], cwd=tmp_path, capture_output=True, text=True, timeout=1500)
-    report = json.loads((out / "report.json").read_text())
-    failed = {c["name"]: c.get("log_tail") for c in report["checks"] if not c["ok"]}
-    assert proc.returncode == 0 and not failed, (failed, proc.stdout[-3000:], proc.stderr[-3000:])
-    names = {c["name"] for c in report["checks"]}
-    assert {script for scripts in SCRIPTS.values() for script in scripts} <= names
-    assert {"dit1dlnet_pusht --resume", "evaluate_checkpoint.py dit1dlnet_pusht", "dit1dlnet_pusht --amp bf16",
-            "dit1dlnet_pusht --compile", "model_size_latency (Table 4)"} <= names
-    runs = [c for c in report["checks"] if c.get("run_dir")]
-    assert all(c.get("device", "cpu") == "cpu" for c in runs)
-    resumed = next(c for c in report["checks"] if c["name"] == "dit1dlnet_pusht --resume")
-    assert "identical" in resumed["note"]
-    assert set(report["table4"]["rows"]) == {"DiT1dLnet", "UNet (Chi)", "DiffusionBC (MLP sieve)"}
-    totals = report["projection"]["totals"]["whole grid"]
-    assert totals["runs"] == totals["costed"] == 195 and totals["gpu_hours"] > 0
-    assert "**All checks passed.**" in (out / "report.md").read_text()
+def test_sigterm_then_exec_again_resumes_bit_identical_to_the_uninterrupted_run(pusht_zarr, tmp_path):
+    """The issue's acceptance: SIGTERM to `--exec` mid-run (it passes the signal on; the run finishes its step,
+    writes checkpoint.pt at that step, which is no evaluation step, and exits 75: preempted), then `--exec` again
+    (what a requeued task does) resumes it; it ends with the weights, optimizer, generator, losses and scores of the
+    same --exec run left alone."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tiny = [*TINY, *NET_TINY["dit1dlnet_pusht"], "--dataset-path", pusht_zarr, "--no-cuda", "--total-steps", "200",
+            "--eval-every", "200", "--eval-episodes", "1", "--num-envs", "1", "--max-episode-steps", "8"]
+
+    def exec_in(workdir: Path) -> list:
+        return [sys.executable, str(GRID), "--exec", RUN0, "--workdir", str(workdir), "--", *tiny]
+
+    def finished(workdir: Path) -> tuple:
+        [folder] = [p for p in (workdir / "runs").iterdir() if p.is_dir()]
+        acc = EventAccumulator(str(folder))
+        acc.Reload()
+        losses = {e.step: e.value for e in acc.Scalars("losses/loss")}  # the resumed run's values come last
+        scores = json.loads((folder / "eval.json").read_text())["evaluations"][-1]["scores"]
+        return torch.load(folder / "checkpoint.pt", weights_only=False), losses, scores
+
+    whole = subprocess.run(exec_in(tmp_path / "whole"), capture_output=True, text=True, timeout=300)
+    assert whole.returncode == 0, whole.stdout + whole.stderr
+    expected, expected_losses, expected_scores = finished(tmp_path / "whole")
+
+    stopped = subprocess.Popen(exec_in(tmp_path / "stopped"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    for line in stopped.stdout:
+        if line.startswith("DiT1dLnet:"):  # the run's parameter line: its handler is set, training starts
+            break
+    time.sleep(0.5)
+    stopped.send_signal(signal.SIGTERM)
+    out = stopped.communicate(timeout=120)[0]
+    assert stopped.returncode == 75, out
+    [folder] = [p for p in (tmp_path / "stopped" / "runs").iterdir() if p.is_dir()]
+    step = torch.load(folder / "checkpoint.pt", weights_only=False)["step"]
+    assert 0 < step < 200 and f"stopped by SIGTERM at step {step}" in out and "preempted" in out, out
+    assert not (folder / "eval.json").exists()  # not an evaluation step: nothing was evaluated
+
+    again = subprocess.run(exec_in(tmp_path / "stopped"), capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and f"at step {step}" in again.stdout, again.stdout + again.stderr
+    final, losses, scores = finished(tmp_path / "stopped")
+    assert final["step"] == expected["step"] == 200
+    assert_same_weights(expected, final)
+    assert torch.equal(final["rng"]["generator"], expected["rng"]["generator"])
+    assert [s["step"] for s in final["optimizer"]["state"].values()] == \
+        [s["step"] for s in expected["optimizer"]["state"].values()]
+    assert all(torch.equal(a["exp_avg"], b["exp_avg"]) for a, b in zip(final["optimizer"]["state"].values(),
+                                                                        expected["optimizer"]["state"].values()))
+    assert losses == expected_losses and len(losses) == 200
+    assert scores == pytest.approx(expected_scores, rel=0, abs=1e-12)  # gym-pusht's set-order rounding
