@@ -99,6 +99,7 @@ def evaluate_checkpoint(script, ckpt: dict, path: str, args, video_dir=None, des
     if args.num_threads > 0:
         torch.set_num_threads(args.num_threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32  # as the scripts set it
     ema, normalizer, diffusion = build_policy(script, ckpt, args, device)
     env = (ckpt["env_args"],) if "env_args" in ckpt else ()  # robomimic and Kitchen build their env from these
     start = time.time()
@@ -135,8 +136,11 @@ if __name__ == "__main__":
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2)
     eval_path = os.path.join(run_dir, "eval.json")
-    script.write_json(eval_path, {"dataset": ckpt.get("dataset"), "evaluations": [result],
-                                  "summary": script.summarize([result])})
+    device = "cuda" if torch.cuda.is_available() and args.cuda else "cpu"
+    script.write_json(eval_path, {"dataset": ckpt.get("dataset"),
+                                  "run": {"device": script.describe_device(torch.device(device), args),
+                                          "tf32": args.tf32, "amp": args.amp, "compile": args.compile},
+                                  "evaluations": [result], "summary": script.summarize([result])})
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(
         f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))

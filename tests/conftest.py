@@ -21,7 +21,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 # pytest.ini runs the files in two worker processes, handing out whole files in collection order: the longest go first
 # (by their share of a one-process run), so that the two workers end together.
-LONGEST_FIRST = ("test_kitchen.py", "test_robomimic.py", "test_paper_grid.py", "test_robomimic_generator.py",
+LONGEST_FIRST = ("test_kitchen.py", "test_robomimic.py", "test_gpu_check.py", "test_paper_grid.py",
+                 "test_robomimic_generator.py",
                  "test_benchmarks.py", "test_runs.py", "test_learning.py", "test_robomimic_conversion.py")
 
 
