@@ -606,12 +606,12 @@ class SinusoidalPosEmb(nn.Module):
 
     def __init__(self, dim: int):
         super().__init__()
-        self.dim = dim
+        half = dim // 2
+        # computed once, and not saved (persistent=False): the checkpoints hold the same tensors as without it
+        self.register_buffer("freqs", torch.exp(-math.log(10000) * torch.arange(half) / (half - 1)), persistent=False)
 
     def forward(self, k: torch.Tensor) -> torch.Tensor:
-        half = self.dim // 2
-        freqs = torch.exp(-math.log(10000) * torch.arange(half, device=k.device) / (half - 1))
-        angles = k.float()[:, None] * freqs[None, :]  # (B, dim/2)
+        angles = k.float()[:, None] * self.freqs[None, :]  # (B, dim/2)
         return torch.cat([angles.sin(), angles.cos()], dim=-1)  # (B, dim)
 
 
@@ -730,6 +730,7 @@ class DDPM:
         self.coef_xk = as_f32((1 - alpha_bars_prev) * alphas.sqrt() / (1 - alpha_bars))
         self.variance = as_f32((betas * (1 - alpha_bars_prev) / (1 - alpha_bars)).clamp_min(1e-20))
         self.std = self.variance.sqrt() * (torch.arange(num_steps, device=device) > 0)  # no noise at the last step
+        self.sqrt_alpha_bars, self.sqrt_one_minus_alpha_bars = self.alpha_bars.sqrt(), (1 - self.alpha_bars).sqrt()
 
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Eq. (2): x_k = sqrt(alpha_bar_k) x_0 + sqrt(1 - alpha_bar_k) eps."""
@@ -744,7 +745,7 @@ class DDPM:
     def step(self, eps: torch.Tensor, k, x_k: torch.Tensor, noise: Optional[torch.Tensor]) -> torch.Tensor:
         """One ancestral step x_k -> x_{k-1} (k an int or a (1,) tensor): eq. (7)'s x0 estimate, clipped to [-1, 1],
         then the posterior mean plus sqrt(variance) noise (no noise at the last step, k = 0)."""
-        x0 = ((x_k - (1 - self.alpha_bars[k]).sqrt() * eps) / self.alpha_bars[k].sqrt()).clamp(-1, 1)
+        x0 = ((x_k - self.sqrt_one_minus_alpha_bars[k] * eps) / self.sqrt_alpha_bars[k]).clamp(-1, 1)
         mean = self.coef_x0[k] * x0 + self.coef_xk[k] * x_k
         return mean if noise is None else mean + self.std[k] * noise  # std is 0 at k = 0
 
@@ -807,7 +808,7 @@ def evaluate(model, normalizer, diffusion, env_args, args, device, video_dir: Op
             RobosuiteEnv(env_args, obs_keys_of(args), obs_dim, env_action_dim, "rgb_array" if render else None),
             max_steps)) for i in range(num_envs)],
         context="forkserver", autoreset_mode=gym.vector.AutoresetMode.DISABLED)  # forkserver: not a fork of torch
-    bar = tqdm(total=args.eval_episodes, desc=desc, leave=False, mininterval=PROGRESS_INTERVAL)
+    bar = tqdm(total=args.eval_episodes, desc=desc, leave=False, **PROGRESS_BAR)
     for first in range(0, args.eval_episodes, num_envs):
         round_seeds = seeds[first:first + num_envs]
         n = len(round_seeds)
@@ -897,8 +898,8 @@ def log_evaluation(writer, result: dict, step: int):
 
 
 # --------------------------------------------------------------------------------- infrastructure: errors, checkpoints
-PROGRESS_INTERVAL = 0.1 if sys.stderr.isatty() else 60  # seconds between progress bar updates: a job log gets
-# one line a minute
+# Off a terminal (a job log) a progress bar is redrawn once a minute: tqdm's monitor would redraw it every 10 s.
+PROGRESS_BAR = {} if sys.stderr.isatty() else {"mininterval": 60, "maxinterval": 60}
 EXIT_PREEMPTED = 75  # EX_TEMPFAIL: stopped by a signal after writing the checkpoint; paper_grid.py --exec requeues it
 
 
@@ -1124,7 +1125,7 @@ if __name__ == "__main__":
     evaluate_now = ckpt is not None and (step % args.eval_every == 0 or step == args.total_steps) and \
         all(e["step"] != step for e in history)
     segment_start, segment_step = time.time(), step  # steps/s is measured between evaluations and checkpoints
-    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True, mininterval=PROGRESS_INTERVAL)
+    bar = tqdm(total=args.total_steps, initial=step, desc="train", dynamic_ncols=True, **PROGRESS_BAR)
     while step < args.total_steps or evaluate_now:
         # 4. The evaluation of the EMA weights, when step 3 below has asked for one.
         if evaluate_now:
