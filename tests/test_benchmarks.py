@@ -15,29 +15,118 @@ from conftest import (REPO, assert_clean_error, assert_same_pusht_scores, conten
                       run_inline)
 
 
+def load_latency():
+    return load_script("model_size_latency", REPO / "benchmarks" / "model_size_latency.py")
+
+
 def test_model_size_latency_smoke(tmp_path):
-    """Run from the repo root without --markdown: it prints its tables and leaves docs/benchmarks.md alone."""
+    """The CPU-recipe Lift-ph networks through the CLI, eager and compiled (aot_eager: traced, no code generation),
+    run from the repo root without --markdown: it prints its tables and leaves docs/benchmarks.md alone. Then
+    --markdown's rewrite on a copy, and the paper-size networks (Table 4) built as the benchmark builds them."""
+    bench = load_latency()
     out, doc = tmp_path / "latency.json", REPO / "docs" / "benchmarks.md"
     before = doc.read_bytes()
     proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "model_size_latency.py"), "--repeats", "1",
-                           "--warmup", "0", "--configs", "lift-ph", "--eval-batch", "2", "--train-batch", "4",
-                           "--threads", "1", "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=600)
+                           "--warmup", "0", "--configs", "lift-ph", "--sizes", "cpu_recipe", "--compile-backend",
+                           "aot_eager", "--train-batch", "4", "--threads", "1", "--out", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     results = json.loads(out.read_text())
-    assert results["machine"]["threads"] == 1
-    rows = results["configs"]["lift-ph"]
+    assert results["machine"]["threads"] == 1 and results["machine"]["matmul_peak_gflops"] > 0
+    compiled = dict(results["compile"])
+    assert compiled.pop("setup_s") > 0 and compiled == {"backend": "aot_eager", "mode": None, "dynamic": False}
+    assert "configs" not in results  # the paper sizes' rows, which benchmarks/gpu_check.py reads, were not measured
+    rows = results["sizes"]["cpu_recipe"]["lift-ph"]
     assert set(rows) == {"DiT1dLnet", "UNet (Chi)", "DiffusionBC (MLP sieve)"}
-    # the scripts' real default networks on lift-ph: the paper's Table 4 sizes
-    assert abs(rows["DiT1dLnet"]["params_m"] - 13.482) / 13.482 < 0.05
-    assert abs(rows["UNet (Chi)"]["params_m"] - 68.913) / 68.913 < 0.01
-    assert abs(rows["DiffusionBC (MLP sieve)"]["params_m"] - 0.834) / 0.834 < 0.10
+    # the networks, batches and envs of benchmarks/robomimic_cpu_recipe*.sh, read from those files
+    assert rows["DiT1dLnet"]["changes"] == {"d_model": 128, "n_heads": 4, "n_res_blocks": 1}
+    assert rows["UNet (Chi)"]["changes"] == {"down_dims": [32, 64, 128], "step_embed_dim": 128, "obs_embed_dim": 128}
+    assert rows["DiffusionBC (MLP sieve)"]["changes"] == {}
+    assert abs(rows["DiT1dLnet"]["params_m"] - 0.80) < 0.01  # "0.80M parameters on Lift-ph" (the recipe)
+    assert [r["own_batch"] for r in rows.values()] == [64, 64, 512]
+    assert all(r["eval_batch"] == 10 for r in rows.values())  # the recipes' --num-envs
     assert rows["DiffusionBC (MLP sieve)"]["passes_default"] == 58  # 50 DDPM steps + 8 Diffusion-X
     assert rows["DiT1dLnet"]["passes_default"] == rows["DiT1dLnet"]["passes_equal"] == 50
     for row in rows.values():
-        assert all(row[k] > 0 for k in ("infer_b1_default_ms", "infer_b1_equal_ms", "infer_batch_default_ms",
-                                        "train_own_batch_ms", "train_common_batch_ms"))
-    assert "| DiT1dLnet | 13.9" in proc.stdout and "68.913" in proc.stdout
+        assert all(row[k] > 0 for k in (
+            "infer_b1_default_ms", "infer_b1_equal_ms", "infer_batch_default_ms", "infer_b1_default_compiled_ms",
+            "infer_batch_default_compiled_ms", "compile_s_b1", "compile_s_batch", "train_own_batch_ms",
+            "train_common_batch_ms", "flops_forward_b1", "aten_ops_forward_b1"))
+        assert row["flops_forward_batch"] == 10 * row["flops_forward_b1"]  # matmuls and convolutions: linear in B
+        for label in ("b1", "batch"):
+            for mode, suffix in (("eager", ""), ("compiled", "_compiled")):
+                seconds = row[f"infer_{label}_default{suffix}_ms"] / 1e3
+                expected = row[f"flops_forward_{label}"] * row["passes_default"] / seconds / 1e9
+                assert row[f"gflops_{label}_{mode}"] == pytest.approx(expected)
+    assert "## lift-ph, CPU-recipe sizes" in proc.stdout and "DiT1dLnet d_model 128, n_heads 4" in proc.stdout
+    assert "| DiT1dLnet | 1 | 50 |" in proc.stdout and "| DiT1dLnet | 10 | 50 |" in proc.stdout
     assert doc.read_bytes() == before
+    # --markdown rewrites what it generated and keeps the hand-written section from its heading on
+    copy = tmp_path / "benchmarks.md"
+    copy.write_text("# old title\n\nold table\n\n## How to read these numbers\n\n- by hand\n")
+    bench.rewrite_markdown(copy, bench.markdown_table(results))
+    text = copy.read_text()
+    assert text.startswith("# Model size and speed") and "old table" not in text
+    assert text.endswith("\n## How to read these numbers\n\n- by hand\n") and text.count("by hand") == 1
+    # the scripts' real default networks on lift-ph: the paper's Table 4 sizes
+    built = {name: bench.Method(name, bench.load_script(per_config["lift-ph"]), "lift-ph", bench.CONFIGS["lift-ph"],
+                                torch.device("cpu")) for name, per_config in bench.METHODS.items()}
+    assert abs(built["DiT1dLnet"].params / 1e6 - 13.482) / 13.482 < 0.05
+    assert abs(built["UNet (Chi)"].params / 1e6 - 68.913) / 68.913 < 0.01
+    assert abs(built["DiffusionBC (MLP sieve)"].params / 1e6 - 0.834) / 0.834 < 0.10
+    assert all(m.eval_batch == 50 and m.changes == {} for m in built.values())  # the paper's 50 episodes
+
+
+def test_model_size_latency_counts_flops_and_operators_by_hand():
+    """FLOPs of one DiT1dLnet forward (DiT blocks with attention, the CNN decoder) against a count by hand of its
+    matmuls, convolutions and attention products, 2 per multiply-add, at two batches; the operator count of a
+    Linear + ReLU (transpose, addmm, relu)."""
+    bench, script = load_latency(), load_script("dit1dlnet_pusht")
+    d, blocks, kernel, horizon, obs_steps, obs_dim, action_dim = 32, 2, 5, 16, 2, 20, 2
+    args = script.Args(d_model=d, n_heads=4, n_dit_blocks=blocks, n_res_blocks=1, n_groups=4, kernel_size=kernel)
+    model = script.build_model(args, obs_dim, action_dim)
+    for batch in (1, 3):
+        def linear(i, o, tokens=1):
+            return 2 * batch * tokens * i * o
+
+        def conv(i, o, k):
+            return 2 * batch * horizon * i * o * k
+        hand = linear(obs_steps * obs_dim, d) + linear(d, d)  # observation MLP
+        hand += linear(d, 4 * d) + linear(4 * d, d) + linear(action_dim, d, horizon)  # step MLP, action input
+        hand += blocks * (linear(d, 5 * d)  # adaLN modulation
+                          + linear(d, 3 * d, horizon) + 2 * 2 * batch * horizon * horizon * d  # qkv, QK^T and AV
+                          + linear(d, d, horizon) + linear(d, 4 * d, horizon) + linear(4 * d, d, horizon))
+        in_ch = d
+        for width in (d // 8, d // 4, d // 2):  # one ChiResidualBlock a stage, its 1x1 skip, the triple residual
+            hand += conv(in_ch, width, kernel) + conv(width, width, kernel) + linear(d, 2 * width)
+            hand += conv(in_ch, width, 1) + conv(action_dim, width, 1)
+            in_ch = width
+        hand += conv(d // 2, action_dim, 1)
+        inputs = (torch.randn(batch, horizon, action_dim), torch.full((batch,), 4), torch.randn(batch, 2, obs_dim))
+        assert bench.forward_flops(model, inputs) == hand
+    assert bench.forward_ops(torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.ReLU()), (torch.randn(2, 4),)) == 3
+    assert bench.forward_ops(model, inputs) > 50
+
+
+def test_model_size_latency_compiled_network_samples_the_eager_chunk():
+    """The benchmark's compiled denoising step (aot_eager), in the script's own sampling loop, draws the eager loop's
+    chunk within 1e-5, as one graph for all five steps. The weights are perturbed off DiT's zero-initialised gates so that every layer
+    counts."""
+    bench, script = load_latency(), load_script("dit1dlnet_pusht")
+    torch.manual_seed(0)
+    model = script.build_model(script.Args(d_model=32, n_heads=4, n_dit_blocks=1, n_res_blocks=1, n_groups=4), 20, 2)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    counters = torch._dynamo.utils.counters
+    torch._dynamo.reset()
+    counters.clear()
+    ddpm, obs = script.DDPM(5, "cpu"), torch.randn(3, 2, 20)
+    compiled = bench.compile_network(ddpm.denoise_step, "aot_eager", torch.device("cpu"))
+    eager = ddpm.sample(model.eval(), obs, 16, 2, torch.Generator().manual_seed(1))
+    chunk = ddpm.sample(model, obs, 16, 2, torch.Generator().manual_seed(1), denoise_step=compiled)
+    assert (chunk - eager).abs().max() < 1e-5 and eager.abs().max() > 0.1
+    assert counters["stats"]["unique_graphs"] == 1 and not counters["graph_break"]
 
 
 def test_plot_learning_curves(tmp_path):
