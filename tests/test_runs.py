@@ -168,6 +168,23 @@ def test_save_resume_matches_uninterrupted_run_and_evaluate_checkpoint(script, p
     assert tensorboard_scalars(runs["evaluated_dir"], "eval/score") == [(4, pytest.approx(evaluation["score"]))]
 
 
+@pytest.mark.parametrize("script", ["dit1dlnet_pusht", "diffusion_bc"])  # the UNet's DDPM is DiT1dLnet's twin
+def test_evaluate_checkpoint_with_compiled_sampling_scores_as_eager(script, pusht_runs, tmp_path):
+    """--compile samples through the compiled denoising step (aot_eager here: traced, no code generation): the
+    final checkpoint scores as the run's own eager evaluation did, on the same states, within float noise, and
+    eval.json says so. (Inductor on the 6,000-step CPU-recipe checkpoint: docs/benchmarks.md.)"""
+    runs = pusht_runs(script)
+    proc = evaluate_checkpoint([runs["run_dir"] / "checkpoint.pt", "--compile", "--compile-backend", "aot_eager"],
+                               cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads((only_run_dir(tmp_path) / "eval.json").read_text())
+    [evaluation], last = report["evaluations"], runs["report"]["evaluations"][-1]
+    assert report["run"]["compile"] is True and evaluation["compiled_sampling"] is True
+    assert last["compiled_sampling"] is False and evaluation["seeds"] == last["seeds"]
+    assert evaluation["scores"] == pytest.approx(last["scores"], rel=0, abs=1e-6)
+    assert evaluation["successes"] == last["successes"]
+
+
 @each_script
 def test_a_resumed_run_first_evaluates_the_step_its_eval_json_lacks(script, pusht_runs, tmp_path):
     """The checkpoint is written before its evaluation: a run stopped during the evaluation of step 2 holds
