@@ -34,6 +34,7 @@ FAST = ["tests/test_reference_values.py", "tests/test_pusht_units.py", "tests/te
 LEARN = ["tests/test_learning.py"]
 EMA = ["tests/test_runs.py::test_ema_and_learning_rate_schedule_step_by_step"]
 METRICS = ["tests/test_metrics.py"]
+SIGTERM = "tests/test_paper_grid.py::test_sigterm_then_exec_again_resumes_bit_identical_to_the_uninterrupted_run"
 
 # (what breaks, scripts that must hold the line (every other script holding it gets the same bug), old line, new
 # line, tests to run)
@@ -80,14 +81,14 @@ MUTANTS = [
      "return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2", "return math.cos((t + 0.008) * math.pi / 2) ** 2",
      FAST),
     ("sampler skips the clip of the x0 estimate", PUSHT,
-     "x0 = ((x_k - (1 - self.alpha_bars[k]).sqrt() * eps) / self.alpha_bars[k].sqrt()).clamp(-1, 1)",
-     "x0 = ((x_k - (1 - self.alpha_bars[k]).sqrt() * eps) / self.alpha_bars[k].sqrt())", FAST),
+     "x0 = ((x_k - self.sqrt_one_minus_alpha_bars[k] * eps) / self.sqrt_alpha_bars[k]).clamp(-1, 1)",
+     "x0 = ((x_k - self.sqrt_one_minus_alpha_bars[k] * eps) / self.sqrt_alpha_bars[k])", FAST),
     ("posterior coefficients swapped", PUSHT,
      "mean = self.coef_x0[k] * x0 + self.coef_xk[k] * x_k", "mean = self.coef_xk[k] * x0 + self.coef_x0[k] * x_k",
      FAST),
     ("noise added at the last step too", PUSHT,
-     "return mean + self.variance[k].sqrt() * noise if k > 0 else mean",
-     "return mean + self.variance[k].sqrt() * noise", FAST),
+     "self.std = self.variance.sqrt() * (torch.arange(num_steps, device=device) > 0)  # no noise at the last step",
+     "self.std = self.variance.sqrt()", FAST),
     ("loss regresses x0 instead of the noise", PUSHT,
      "return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs).float(), noise)",
      "return F.mse_loss(model(self.add_noise(x0, noise, k), k, obs).float(), x0)", LEARN),
@@ -168,8 +169,27 @@ MUTANTS = [
      'self.last = (self.last[0], 0.0, True, False, {"error": describe(exc)})',
      'self.last = (self.last[0], 0.0, False, False, {"error": describe(exc)})', METRICS),
     ("a resumed run skips the evaluation its checkpoint was written for", PUSHT + ROBOMIMIC + KITCHEN,
-     'evaluate_now = ckpt is not None and all(e["step"] != step for e in history)', "evaluate_now = False",
-     ["tests/test_runs.py"]),
+     "evaluate_now = ckpt is not None and (step % args.eval_every == 0 or step == args.total_steps) and \\",
+     "evaluate_now = False and \\", ["tests/test_runs.py"]),
+    ("a signal does not write the checkpoint", PUSHT + ROBOMIMIC + KITCHEN,
+     "save_now = bool(stop) or args.save_model and (", "save_now = args.save_model and (", [SIGTERM]),
+    ("a stopped run exits 0, which no grid requeues", PUSHT + ROBOMIMIC + KITCHEN,
+     "raise SystemExit(EXIT_PREEMPTED)", "raise SystemExit(0)", [SIGTERM]),
+    ("--checkpoint-every is ignored", PUSHT + ROBOMIMIC + KITCHEN,
+     "evaluate_now or args.checkpoint_every > 0 and step % args.checkpoint_every == 0)", "evaluate_now)",
+     ["tests/test_runs.py::test_kill_9_with_checkpoint_every_resumes_bit_identical_to_the_uninterrupted_run"]),
+    ("the loss is never checked for NaN", PUSHT + ROBOMIMIC + KITCHEN,
+     "if not math.isfinite(loss_value):", "if False:",
+     ["tests/test_runs.py::test_nan_loss_stops_without_touching_the_checkpoint"]),
+    ("--compile leaves sampling eager", PUSHT + ROBOMIMIC + KITCHEN,
+     "denoise_step = compiled(diffusion.denoise_step, args, device) if args.compile else None", "denoise_step = None",
+     ["tests/test_runs.py::test_evaluate_checkpoint_with_compiled_sampling_scores_as_eager"]),
+    ("the denoising step reads k as a Python int (a graph per step)", PUSHT,
+     "return self.step(model(x, k.expand(x.shape[0]), obs), k, x, noise)",
+     "return self.step(model(x, k.expand(x.shape[0]), obs), int(k), x, noise)", FAST),
+    ("robomimic plans only the live episodes (the batch shrinks)", ROBOMIMIC,
+     "padded = np.concatenate([history, np.repeat(history[-1:], num_envs - n, axis=0)])  # (N, To, Do)",
+     "padded = history[live]  # (N, To, Do)", METRICS),
 ]
 
 

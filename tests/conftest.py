@@ -52,6 +52,7 @@ NET_TINY = {
                               "--n-groups", "4"],
     "diffusion_bc": ["--embed-dim", "16", "--hidden-dim", "32", "--diffusion-steps", "5", "--extra-sample-steps",
                      "2"],
+    "bc_rnn": ["--rnn-hidden-dim", "16"],
 }
 
 

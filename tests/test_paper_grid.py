@@ -429,8 +429,9 @@ def test_sigterm_then_exec_again_resumes_bit_identical_to_the_uninterrupted_run(
         acc = EventAccumulator(str(folder))
         acc.Reload()
         losses = {e.step: e.value for e in acc.Scalars("losses/loss")}  # the resumed run's values come last
-        scores = json.loads((folder / "eval.json").read_text())["evaluations"][-1]["scores"]
-        return torch.load(folder / "checkpoint.pt", weights_only=False), losses, scores
+        evaluations = json.loads((folder / "eval.json").read_text())["evaluations"]
+        assert [e["step"] for e in evaluations] == [200]  # the resumed run evaluates at evaluation steps only
+        return torch.load(folder / "checkpoint.pt", weights_only=False), losses, evaluations[-1]["scores"]
 
     whole = subprocess.run(exec_in(tmp_path / "whole"), capture_output=True, text=True, timeout=300)
     assert whole.returncode == 0, whole.stdout + whole.stderr

@@ -174,9 +174,12 @@ def test_evaluate_checkpoint_with_compiled_sampling_scores_as_eager(script, push
     final checkpoint scores as the run's own eager evaluation did, on the same states, within float noise, and
     eval.json says so. (Inductor on the 6,000-step CPU-recipe checkpoint: docs/benchmarks.md.)"""
     runs = pusht_runs(script)
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
     proc = evaluate_checkpoint([runs["run_dir"] / "checkpoint.pt", "--compile", "--compile-backend", "aot_eager"],
                                cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] >= 1  # it ran in this process: sampling compiled
     report = json.loads((only_run_dir(tmp_path) / "eval.json").read_text())
     [evaluation], last = report["evaluations"], runs["report"]["evaluations"][-1]
     assert report["run"]["compile"] is True and evaluation["compiled_sampling"] is True

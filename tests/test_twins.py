@@ -25,8 +25,9 @@ SCRIPTS = {
     "dit1dlnet_kitchen": ("kitchen", "dit1dlnet"),
     "diffusion_policy_unet_kitchen": ("kitchen", "unet"),
     "diffusion_bc_kitchen": ("kitchen", "dbc"),
+    "bc_rnn": ("pusht", "bc_rnn"),
 }
-METHODS = {"dit1dlnet", "unet", "dbc"}
+METHODS = {"dit1dlnet", "unet", "dbc", "bc_rnn"}
 FAMILIES = {"pusht", "robomimic", "kitchen"}
 
 # Definitions that differ between benchmark families (for the same method): name -> (families whose copy differs
@@ -57,12 +58,18 @@ METHOD_SPECIFIC = {
     "check_args": (METHODS, FAMILIES, "each network's flags are checked"),
     "build_model": (METHODS, FAMILIES, "the network itself"),
     "DDPM": ({"dbc"}, FAMILIES, "DiffusionBC's sampler adds Diffusion-X, extra denoising passes at k = 0"),
-    "evaluate": ({"dbc"}, FAMILIES, "DiffusionBC's one-action chunk starts at the newest observation, and it "
-                                    "samples with Diffusion-X; on robomimic it may execute delta actions"),
+    "evaluate": ({"dbc", "bc_rnn"}, FAMILIES, "DiffusionBC's one-action chunk starts at the newest observation, and "
+                                              "it samples with Diffusion-X; on robomimic it may execute delta "
+                                              "actions; BC-RNN acts once per step from a carried LSTM state"),
     "load_dataset": ({"dbc"}, {"robomimic"}, "DiffusionBC on robomimic reads delta or absolute actions "
                                              "(--action-space, Table A1: Vel)"),
-    "training_windows": ({"dbc"}, FAMILIES, "DiffusionBC's window holds the observations, then its one action"),
-    "window_tensors": ({"dbc"}, FAMILIES, "DiffusionBC's actions start at the newest observation of the window"),
+    "training_windows": ({"dbc", "bc_rnn"}, FAMILIES, "DiffusionBC's window holds the observations, then its one "
+                                                      "action; BC-RNN's is robomimic's sequence, padded after the end"),
+    "window_tensors": ({"dbc", "bc_rnn"}, FAMILIES, "DiffusionBC's actions start at the newest observation of the "
+                                                    "window; BC-RNN takes one observation and one action per frame"),
+    "load_checkpoint": ({"bc_rnn"}, FAMILIES, "BC-RNN's checkpoint has no EMA and no learning-rate schedule"),
+    "__main__": ({"bc_rnn"}, FAMILIES, "BC-RNN trains by the GMM's likelihood with a constant learning rate and "
+                                       "evaluates its trained weights: no DDPM, schedule or EMA"),
 }
 
 
