@@ -355,7 +355,9 @@ def markdown_table(results) -> str:
     configuration, and the paper's figures."""
     machine, compiled = results["machine"], results["compile"]
     peak = machine["matmul_peak_gflops"]
-    compile_text = (f"`torch.compile(network, dynamic=False)`, around which the script's sampling loop stays eager; "
+    compile_text = (f"each denoising step (the network and the ancestral step) through "
+                    f"`torch.compile(DDPM.denoise_step, dynamic=False)` as `--compile` samples, the loop and its "
+                    f"noise draws eager; "
                     f"backend {compiled['backend']}"
                     f"{', mode ' + compiled['mode'] if compiled['mode'] else ''}"
                     if compiled else "not measured")
