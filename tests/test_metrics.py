@@ -121,6 +121,13 @@ def expected_plans(steps: int, action_steps: int) -> list:
     return [(max(t - 1, 0), t) for t in range(0, steps, action_steps)]
 
 
+def assert_rounds_planned_until_their_last_episode_ends(sampler, steps: dict, args):
+    """Each round is planned (all its envs at once) until its last episode ends, then the next round starts: a
+    round whose episodes end by step T takes ceil(T / action_steps) batches (none when every reset failed)."""
+    rounds = [range(i, min(i + args.num_envs, args.eval_episodes)) for i in range(0, args.eval_episodes, args.num_envs)]
+    assert len(sampler.histories) - 5 == sum(-(-max(steps.get(j, 0) for j in r) // args.action_steps) for r in rounds)
+
+
 def plans_by_episode(sampler, episode_and_step, steps: dict) -> dict:
     """{episode: [(step, step) of each plan's two observations]}, from the histories the sampler was given, without
     the five batch-1 samples that time one chunk after the rollout (inference_ms_batch1); `episode_and_step` reads
@@ -179,6 +186,7 @@ def robomimic_evaluation(name: str, monkeypatch, log_dir, **errors) -> tuple:
         np.testing.assert_allclose(log["action"], ROBOMIMIC_ENV_ACTION[controller], atol=1e-6)
     steps = {i: log["steps"] for i, log in logs.items()}
     plans = plans_by_episode(sampler, lambda obs: (int(obs[1]), int(obs[0]) - 20), steps)
+    assert_rounds_planned_until_their_last_episode_ends(sampler, steps, args)
     return result, plans, steps, args.action_steps, sampler
 
 
@@ -244,6 +252,7 @@ def kitchen_evaluation(name: str, monkeypatch, log_dir, **errors) -> tuple:
     assert result["seeds"] == [100_000, 100_001, 100_002]
     steps = {i: log["steps"] for i, log in read_logs(log_dir, 100_000).items()}
     plans = plans_by_episode(sampler, lambda obs: (int(obs[0]) // 100, int(obs[0]) % 100), steps)
+    assert_rounds_planned_until_their_last_episode_ends(sampler, steps, args)
     return result, plans, steps, args.action_steps, sampler
 
 
