@@ -1,9 +1,10 @@
 """Evaluate a checkpoint with the evaluation code of the script that wrote it, and write the result as a run folder.
 
-The checkpoint names its script (dit1dlnet_pusht.py, diffusion_bc_kitchen.py, ...). That script is imported from this
-repository, the EMA network is built from the checkpoint's architecture flags and weights, and the script's own
-`evaluate` rolls it out. No dataset is needed: the normalizer statistics, and on robomimic and Kitchen the env_args
-that build the evaluation env, come from the checkpoint. Every flag of the script may follow the checkpoint; its
+The checkpoint names its script (dit1dlnet_pusht.py, diffusion_bc_kitchen.py, bc_rnn.py, ...). That script is
+imported from this repository, the evaluated network (the EMA weights; BC-RNN's trained ones) is built from the
+checkpoint's architecture flags and weights, and the script's own `evaluate` rolls it out. No dataset is needed:
+the normalizer statistics, and on robomimic and Kitchen the env_args that build the evaluation env, come from the
+checkpoint. Every flag of the script may follow the checkpoint; its
 default is the value the run trained with, so without flags the run's own evaluation is repeated. The architecture
 flags are fixed by the checkpoint.
 
@@ -28,7 +29,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = ("dit1dlnet_pusht.py", "diffusion_policy_unet.py", "diffusion_bc.py",
            "dit1dlnet_robomimic.py", "diffusion_policy_unet_robomimic.py", "diffusion_bc_robomimic.py",
-           "dit1dlnet_kitchen.py", "diffusion_policy_unet_kitchen.py", "diffusion_bc_kitchen.py")
+           "dit1dlnet_kitchen.py", "diffusion_policy_unet_kitchen.py", "diffusion_bc_kitchen.py", "bc_rnn.py")
 
 
 class UserError(Exception):
@@ -81,12 +82,14 @@ def eval_args(script, ckpt: dict, argv: list):
 
 
 def build_policy(script, ckpt: dict, args, device) -> tuple:
-    """(EMA network, normalizer, DDPM) as the run evaluated them; the dims come from the normalizer statistics."""
+    """(network, normalizer, sampler) as the run evaluated them: the EMA weights and the DDPM of the diffusion
+    scripts; BC-RNN's trained weights, and no sampler (its evaluate takes none). The dims come from the normalizer
+    statistics."""
     normalizer = {k: script.Normalizer(v["low"], v["high"]).to(device) for k, v in ckpt["normalizer"].items()}
     obs_dim, action_dim = (normalizer[k].low.numel() for k in ("obs", "action"))
-    ema = script.build_model(args, obs_dim, action_dim).to(device).requires_grad_(False)
-    ema.load_state_dict(ckpt["ema"])
-    return ema, normalizer, script.DDPM(args.diffusion_steps, device)
+    network = script.build_model(args, obs_dim, action_dim).to(device).requires_grad_(False)
+    network.load_state_dict(ckpt["ema"] if "ema" in ckpt else ckpt["model"])
+    return network, normalizer, script.DDPM(args.diffusion_steps, device) if hasattr(script, "DDPM") else None
 
 
 def evaluate_checkpoint(script, ckpt: dict, path: str, args, video_dir=None, desc: str = "eval", **kwargs) -> dict:
@@ -100,11 +103,12 @@ def evaluate_checkpoint(script, ckpt: dict, path: str, args, video_dir=None, des
         torch.set_num_threads(args.num_threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32  # as the scripts set it
-    ema, normalizer, diffusion = build_policy(script, ckpt, args, device)
+    network, normalizer, diffusion = build_policy(script, ckpt, args, device)
+    sampler = () if diffusion is None else (diffusion,)
     env = (ckpt["env_args"],) if "env_args" in ckpt else ()  # robomimic and Kitchen build their env from these
     start = time.time()
     try:
-        result = script.evaluate(ema, normalizer, diffusion, *env, args, device, video_dir, desc=desc, **kwargs)
+        result = script.evaluate(network, normalizer, *sampler, *env, args, device, video_dir, desc=desc, **kwargs)
     except script.UserError as exc:
         raise UserError(str(exc))
     result.update(step=ckpt["step"], checkpoint=os.path.abspath(path), eval_seconds=round(time.time() - start, 1))
@@ -139,7 +143,8 @@ if __name__ == "__main__":
     device = "cuda" if torch.cuda.is_available() and args.cuda else "cpu"
     script.write_json(eval_path, {"dataset": ckpt.get("dataset"),
                                   "run": {"device": script.describe_device(torch.device(device), args),
-                                          "tf32": args.tf32, "amp": args.amp, "compile": args.compile},
+                                          "tf32": args.tf32, "amp": getattr(args, "amp", "none"),
+                                          "compile": getattr(args, "compile", False)},
                                   "evaluations": [result], "summary": script.summarize([result])})
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(

@@ -12,7 +12,7 @@ import torch
 import torch.distributions as D
 import torch.nn.functional as F
 
-from conftest import TINY, assert_clean_error, assert_same_pusht_scores, load_script, only_run_dir, run_inline
+from conftest import REPO, TINY, assert_clean_error, assert_same_pusht_scores, load_script, only_run_dir, run_inline
 
 SCRIPT = "bc_rnn"
 NET_TINY = ["--rnn-hidden-dim", "16"]  # two layers, as the default, at 16 units
@@ -332,3 +332,13 @@ def test_tiny_run_then_resume_is_bit_identical(pusht_zarr, tmp_path):
     bad = run_inline(SCRIPT, flags + ["--rnn-reset-every", "-1"], cwd=tmp_path, tiny=False)
     assert_clean_error(bad, "--rnn-reset-every must be 0")
     assert len(list((tmp_path / "runs").iterdir())) == 1
+    # benchmarks/evaluate_checkpoint.py evaluates the trained weights (there is no EMA), from a folder with no dataset
+    # in reach, as the run's own last evaluation did
+    elsewhere = tmp_path / "no_data"
+    elsewhere.mkdir()
+    evaluated = run_inline("evaluate_checkpoint", [run_dir / "checkpoint.pt", "--dataset-path", "/nonexistent.zarr"],
+                           cwd=elsewhere, tiny=False, script_dir=REPO / "benchmarks")
+    assert evaluated.returncode == 0, evaluated.stderr
+    [evaluation] = json.loads((only_run_dir(elsewhere) / "eval.json").read_text())["evaluations"]
+    assert evaluation["step"] == 4 and evaluation["seeds"] == evaluations[-1]["seeds"]
+    assert_same_pusht_scores(evaluation["scores"], evaluations[-1]["scores"])
