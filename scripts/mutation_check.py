@@ -29,6 +29,8 @@ DIT_UNET = ["dit1dlnet_pusht.py", "diffusion_policy_unet.py"]  # lines Diffusion
 ROBOMIMIC = ["dit1dlnet_robomimic.py", "diffusion_policy_unet_robomimic.py", "diffusion_bc_robomimic.py"]
 KITCHEN = ["dit1dlnet_kitchen.py", "diffusion_policy_unet_kitchen.py", "diffusion_bc_kitchen.py"]
 KITCHEN_GENERATOR = ["scripts/generate_kitchen_demos.py"]
+BC_RNN = ["bc_rnn.py"]
+BC_RNN_TESTS = ["tests/test_bc_rnn.py"]
 PROTOCOLS = ["benchmarks/pusht_protocols.py"]  # Push-T's gym and single initial states, outside the scripts
 FAST = ["tests/test_reference_values.py", "tests/test_pusht_units.py", "tests/test_baselines_units.py"]
 LEARN = ["tests/test_learning.py"]
@@ -187,6 +189,17 @@ MUTANTS = [
     ("robomimic plans only the live episodes (the batch shrinks)", ROBOMIMIC,
      "padded = np.concatenate([history, np.repeat(history[-1:], num_envs - n, axis=0)])  # (N, To, Do)",
      "padded = history[live]  # (N, To, Do)", METRICS),
+    ("BC-RNN never resets its LSTM state in evaluation", BC_RNN,
+     "if t == 0 or args.rnn_reset_every > 0 and t % args.rnn_reset_every == 0:", "if t == 0:", BC_RNN_TESTS),
+    ("BC-RNN samples with its trained standard deviations in evaluation (no low_noise_eval)", BC_RNN,
+     "scales = torch.full_like(means, 1e-4)", "scales = (F.softplus(self.scale(out)) + self.min_std).view(shape)",
+     BC_RNN_TESTS),
+    ("BC-RNN's means are not squashed by tanh", BC_RNN,
+     "means = torch.tanh(self.mean(out)).view(shape)  # (B, T, K, Da)",
+     "means = self.mean(out).view(shape)  # (B, T, K, Da)", BC_RNN_TESTS),
+    ("BC-RNN's mixture weights are not normalized", BC_RNN,
+     "return torch.logsumexp(F.log_softmax(logits, dim=-1) + log_normal, dim=-1)  # (B, T)",
+     "return torch.logsumexp(logits + log_normal, dim=-1)  # (B, T)", BC_RNN_TESTS),
 ]
 
 
@@ -237,7 +250,7 @@ def main():
         for i in chosen:
             what, scripts, old, new, tests = MUTANTS[i - 1]
             # every script that holds the line: the named ones must, and their twins get the same bug
-            targets = [t for t in PUSHT + ROBOMIMIC + KITCHEN + PROTOCOLS + KITCHEN_GENERATOR
+            targets = [t for t in PUSHT + ROBOMIMIC + KITCHEN + BC_RNN + PROTOCOLS + KITCHEN_GENERATOR
                        if (root / t).read_text().count(old) == 1]
             if not set(scripts) <= set(targets):
                 sys.exit(f"mutant {i}: the line is not in {', '.join(sorted(set(scripts) - set(targets)))} "
