@@ -734,8 +734,8 @@ class DDPM:
 
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Eq. (2): x_k = sqrt(alpha_bar_k) x_0 + sqrt(1 - alpha_bar_k) eps."""
-        ab = self.alpha_bars[k].view(-1, *([1] * (x0.dim() - 1)))
-        return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+        shape = (-1, *([1] * (x0.dim() - 1)))
+        return self.sqrt_alpha_bars[k].view(shape) * x0 + self.sqrt_one_minus_alpha_bars[k].view(shape) * noise
 
     def loss(self, model, x0: torch.Tensor, obs: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Eq. (4): MSE between the noise eps ~ N(0, I) and the network's prediction from x_k, at steps k drawn

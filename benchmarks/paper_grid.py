@@ -457,10 +457,8 @@ def launch(run: Run, workdir: Path, lock: int, resume: Optional[Path] = None, lo
     line = f"[{time.strftime('%Y-%m-%d %H:%M:%S')}] {'resume' if resume else 'start'}: {shlex.join(cmd)}\n"
     (log or sys.stdout).write(line)
     (log or sys.stdout).flush()
-    # tqdm (4.66 and later) takes TQDM_* variables as its defaults: in a log file, a bar redraws once a minute
-    tqdm_env = {} if log is None and sys.stderr.isatty() else {"TQDM_MININTERVAL": "60"}
     return subprocess.Popen(cmd, cwd=workdir, stdout=log, stderr=subprocess.STDOUT if log else None,
-                            env={**tqdm_env, **os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}, pass_fds=(lock,),
+                            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}, pass_fds=(lock,),
                             process_group=None if "SLURM_JOB_ID" in os.environ else 0)
 
 

@@ -110,8 +110,8 @@ def test_model_size_latency_counts_flops_and_operators_by_hand():
 
 def test_model_size_latency_compiled_network_samples_the_eager_chunk():
     """The benchmark's compiled denoising step (aot_eager), in the script's own sampling loop, draws the eager loop's
-    chunk within 1e-5, as one graph for all five steps. The weights are perturbed off DiT's zero-initialised gates so that every layer
-    counts."""
+    chunk within 1e-5, as one graph for all five steps. The weights are perturbed off DiT's zero-initialised gates
+    so that every layer counts."""
     bench, script = load_latency(), load_script("dit1dlnet_pusht")
     torch.manual_seed(0)
     model = script.build_model(script.Args(d_model=32, n_heads=4, n_dit_blocks=1, n_res_blocks=1, n_groups=4), 20, 2)

@@ -322,8 +322,8 @@ def test_evaluate_replays_the_expert_on_the_real_env_and_an_error_keeps_the_task
     give the recorded first observations, the replayed targets complete the light switch again, with the recorded
     final observation. A simulator error injected in the shorter episode after its last recorded step ends it with
     the task it had and its last good observation, logged by its seed; its env is still planned (the batch keeps
-    its shape) but no longer stepped, while the other episode runs to the step limit. (The video path is covered by the run test: MuJoCo's software renderer takes
-    seconds a frame.)"""
+    its shape) but no longer stepped, while the other episode runs to the step limit. (The video path is covered by
+    the run test: MuJoCo's software renderer takes seconds a frame.)"""
     import gymnasium as gym
     import mujoco
 

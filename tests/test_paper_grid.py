@@ -225,7 +225,7 @@ for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
     signal.signal(s, stop)
 Path(f"{record}.json").write_text(json.dumps({
     "pid": os.getpid(), "own_group": os.getpgrp() == os.getpid(), "argv": sys.argv[1:],
-    "env": {k: os.environ.get(k) for k in ("TQDM_MININTERVAL", "CUDA_VISIBLE_DEVICES")}}))
+    "env": {k: os.environ.get(k) for k in ("CUDA_VISIBLE_DEVICES",)}}))
 Path(f"{record}.ready").touch()
 time.sleep(120)  # a test that failed before it stopped the run leaves no process behind
 sys.exit(3)
@@ -245,7 +245,7 @@ def fake_setup(tmp_path: Path) -> dict:
                        ("scontrol", f'echo "$@" >> {shlex.quote(str(record / "scontrol.args"))}')):
         (bin_dir / name).write_text(f"#!/bin/sh\n{body}\n")
         (bin_dir / name).chmod(0o755)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_") and k != "TQDM_MININTERVAL"}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_")}
     env.update(FAKE_RUN_RECORD=str(record), PATH=f"{bin_dir}{os.pathsep}{env.get('PATH', '')}")
     return {"python": bin_dir / "python", "record": record, "env": env, "workdir": tmp_path / "grid"}
 
@@ -301,7 +301,7 @@ def test_exec_holds_the_runs_lock_and_passes_sigusr1_and_sigterm_on_to_it(tmp_pa
     exec_ = ["--exec", RUN0, "--allow-cpu"]
     first = fake_grid(fake, exec_, env=slurm)
     run = started(fake, RUN0, first)
-    assert not run["own_group"] and run["env"]["TQDM_MININTERVAL"] == "60"  # under SLURM: in the task's group
+    assert not run["own_group"]  # under SLURM: in the task's group
     holder = (fake["workdir"] / "runs" / f"{RUN0}.lock").read_text()
     assert f"pid {first.pid}, SLURM job 1234_7" in holder
     # while it runs, a second --exec of it is refused, and a --local grid skips it

@@ -589,16 +589,15 @@ def test_kill_9_with_checkpoint_every_resumes_bit_identical_to_the_uninterrupted
     assert 0 < killed_step < 200 and killed_step % 20 == 0, killed_step
 
     expected_losses = dict(expected_losses)
-    for folder in (killed_dir,):
-        start = torch.load(folder / "checkpoint.pt", weights_only=False)["step"]
-        resumed = run_script(script, flags + ["--save-model", "--checkpoint-every", "20", "--resume",
-                                              folder / "checkpoint.pt"], cwd=folder.parents[1])
-        assert resumed.returncode == 0, resumed.stderr
-        final = torch.load(folder / "checkpoint.pt", weights_only=False)
-        assert final["step"] == 200
-        assert_same_weights(expected, final)
-        assert torch.equal(final["rng"]["generator"], expected["rng"]["generator"])
-        losses = dict(tensorboard_scalars(folder, "losses/loss"))  # the resumed run's values come last
-        assert [losses[n] for n in range(start + 1, 201)] == [expected_losses[n] for n in range(start + 1, 201)]
-        assert_same_pusht_scores(json.loads((folder / "eval.json").read_text())["evaluations"][-1]["scores"],
-                                 expected_scores)
+    resumed = run_script(script, flags + ["--save-model", "--checkpoint-every", "20", "--resume",
+                                          killed_dir / "checkpoint.pt"], cwd=tmp_path / "kill")
+    assert resumed.returncode == 0, resumed.stderr
+    final = torch.load(killed_dir / "checkpoint.pt", weights_only=False)
+    assert final["step"] == 200
+    assert_same_weights(expected, final)
+    assert torch.equal(final["rng"]["generator"], expected["rng"]["generator"])
+    losses = dict(tensorboard_scalars(killed_dir, "losses/loss"))  # the resumed run's values come last
+    assert [losses[n] for n in range(killed_step + 1, 201)] == \
+        [expected_losses[n] for n in range(killed_step + 1, 201)]
+    assert_same_pusht_scores(json.loads((killed_dir / "eval.json").read_text())["evaluations"][-1]["scores"],
+                             expected_scores)
